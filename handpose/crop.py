@@ -45,3 +45,49 @@ def heatmap_to_crop(cells: np.ndarray, input_size: int = INPUT_SIZE,
     """Heatmap cell coordinates (..., 2) -> crop pixel coordinates (..., 2)."""
     s = input_size / heatmap_size
     return (np.asarray(cells, dtype=np.float64) + 0.5) * s - 0.5
+
+
+def square_box(points: np.ndarray, margin: float = 1.5) -> np.ndarray:
+    """A square box (x0, y0, x1, y1) in px centred on the extent of 2D points (N, 2), with
+    side = margin x the larger extent (the reference pipeline's hand box)."""
+    points = np.asarray(points, dtype=np.float64)
+    lo, hi = points.min(0), points.max(0)
+    centre, side = (lo + hi) / 2.0, max(float((hi - lo).max()) * margin, 1.0)
+    return np.concatenate([centre - side / 2.0, centre + side / 2.0])
+
+
+def box_to_affine(box: np.ndarray, size: int = INPUT_SIZE) -> np.ndarray:
+    """2x3 affine mapping full-image px into a size x size crop of `box` (x0, y0, x1, y1).
+
+    Pixel-centre convention: the box's edges map to the crop's edges (-0.5, size - 0.5).
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"empty box {box}")
+    sx, sy = size / (x1 - x0), size / (y1 - y0)
+    return np.array([[sx, 0.0, -0.5 - x0 * sx], [0.0, sy, -0.5 - y0 * sy]])
+
+
+def apply_affine(affine: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Apply a 2x3 affine (..., 2, 3) to points (..., N, 2)."""
+    affine = np.asarray(affine, dtype=np.float64)
+    uv = np.asarray(uv, dtype=np.float64)
+    return uv @ np.swapaxes(affine[..., :, :2], -1, -2) + affine[..., None, :, 2]
+
+
+def invert_affine(affine: np.ndarray) -> np.ndarray:
+    """Inverse of a 2x3 affine (crop px -> full-image px for a crop transform)."""
+    affine = np.asarray(affine, dtype=np.float64)
+    a_inv = np.linalg.inv(affine[..., :, :2])
+    return np.concatenate([a_inv, -(a_inv @ affine[..., :, 2:])], -1)
+
+
+def crop_image(image: np.ndarray, box: np.ndarray, size: int = INPUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """Cut and resize the box of an image (H, W[, C]) uint8 to size x size (bilinear,
+    black outside the image). Returns (crop, affine full -> crop)."""
+    import cv2  # local: keeps `import handpose` light for callers that never crop
+
+    affine = box_to_affine(box, size)
+    crop = cv2.warpAffine(np.ascontiguousarray(image), affine, (size, size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return crop, affine

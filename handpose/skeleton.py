@@ -11,6 +11,7 @@ import numpy as np
 NUM_JOINTS = 21
 ROOT = 0
 REFERENCE_BONE = (0, 9)  # wrist -> middle MCP
+DEFAULT_REFERENCE_BONE_MM = 80.0  # an adult hand; bundles record their own
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 _SEGMENTS = ("mcp", "pip", "dip", "tip")

@@ -1,0 +1,64 @@
+"""This project's own DetNet checkpoints: one file holding the weights and everything needed
+to rebuild and trust them (trunk configuration, reference bone length, training config and
+state for resuming). Files are written atomically (temporary file, then rename), so an
+interrupted save never leaves a half-written checkpoint behind."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from adapter.detnet import DetNet, DetNetConfig, check_state_dict
+
+FORMAT = "s2dhand-detnet/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: unreadable, foreign, or of the wrong trunk."""
+
+
+def save_checkpoint(path: str | Path, model: DetNet, **extra: Any) -> Path:
+    """Write `model` (weights + config) and `extra` (JSON-like values, optimizer states...)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, "config": model.cfg.to_dict(),
+               "state_dict": model.state_dict(), **extra}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The raw payload of a checkpoint, checked for format; raises CheckpointError."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a torch file: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a {FORMAT} checkpoint "
+                              "(a published S2DHand state dict imports with adapter.detnet.load_reference_checkpoint)")
+    return payload
+
+
+def load_checkpoint(path: str | Path, trunk: str | None = None) -> tuple[DetNet, dict[str, Any]]:
+    """Rebuild the DetNet of a checkpoint. `trunk`: refuse a checkpoint of another size.
+
+    Returns (model in eval mode, the full payload)."""
+    payload = read_checkpoint(path)
+    cfg = DetNetConfig.from_dict(payload["config"])
+    if trunk is not None and cfg.trunk != trunk:
+        raise CheckpointError(f"checkpoint {path} holds a {cfg.trunk!r} trunk, expected {trunk!r}")
+    model = DetNet(cfg)
+    try:
+        check_state_dict(model, payload["state_dict"])
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {path}: {exc}") from exc
+    model.load_state_dict(payload["state_dict"])
+    return model.eval(), payload

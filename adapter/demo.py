@@ -1,0 +1,87 @@
+"""Demo: DetNet on one real stereo pair (STB, frame 0), per-view and fused 3D joints.
+
+The hand boxes come from STB's own labels projected into each image (standing in for a
+hand detector); the joints come from the network alone. STB shows a left hand, so both
+crops are mirrored to right before the network, and the outputs mirrored back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from adapter.paths import DEFAULT_CHECKPOINT, shared_dir
+from handpose.crop import crop_image, square_box
+from handpose.geometry import fuse, kabsch, rotation_angle
+from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM, JOINT_NAMES
+
+
+def stb_boxes(stb: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes of frame 0's hand in the left and right STB images, from its labels."""
+    from scipy.io import loadmat
+
+    joints = loadmat(stb / "B1Counting_BB.mat")["handPara"][:, :, 0].T  # (21, 3) mm, left cam
+    cam = json.loads((stb / "camera_params.json").read_text())["BB2Stereo"]
+    u = cam["fx"] * joints[:, 0] / joints[:, 2] + cam["tx"]
+    v = cam["fy"] * joints[:, 1] / joints[:, 2] + cam["ty"]
+    u_right = u - cam["fx"] * cam["baseline"] / joints[:, 2]
+    return square_box(np.stack([u, v], -1)), square_box(np.stack([u_right, v], -1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m adapter demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    parser.add_argument("--trunk", default="light", help="trunk to build when no checkpoint exists")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    from adapter.checkpoint import load_checkpoint
+    from adapter.detnet import build_detnet
+    from adapter.predict import predict_crops
+
+    stb = shared_dir() / "data" / "stb"
+    images = []
+    for name in ("BB_left_0.png", "BB_right_0.png"):
+        image = cv2.imread(str(stb / name), cv2.IMREAD_COLOR)
+        if image is None:
+            print(f"error: cannot read {stb / name}", file=sys.stderr)
+            return 2
+        images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    boxes = stb_boxes(stb)
+    crops = np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)])
+
+    bone_mm = DEFAULT_REFERENCE_BONE_MM
+    if args.checkpoint.is_file():
+        model, payload = load_checkpoint(args.checkpoint)
+        bone_mm = float(payload.get("reference_bone_mm", bone_mm))
+        print(f"model: {args.checkpoint} ({model.cfg.trunk} trunk)")
+    else:
+        torch.manual_seed(0)
+        model = build_detnet(args.trunk).eval()
+        print(f"model: NO CHECKPOINT at {args.checkpoint}; untrained {args.trunk} DetNet (seed 0):"
+              " the joints below are meaningless until a pre-trained model is shipped")
+
+    pred = predict_crops(model, crops, left=True, bone_mm=bone_mm)
+    # The STB pair is rectified: the right camera is the left one shifted, R = identity.
+    r = np.eye(3)
+    fused1, _ = fuse(pred.joints[0], pred.joints[1], r, pred.confidence[0], pred.confidence[1])
+    print(f"{'joint':<12}{'left view (mm)':>27}{'right view (mm)':>27}{'fused (mm)':>27}  conf L/R")
+    for j, name in enumerate(JOINT_NAMES):
+        row = [f"{pred.joints[v, j, 0]:8.1f}{pred.joints[v, j, 1]:8.1f}{pred.joints[v, j, 2]:8.1f}" for v in (0, 1)]
+        row.append(f"{fused1[j, 0]:8.1f}{fused1[j, 1]:8.1f}{fused1[j, 2]:8.1f}")
+        print(f"{name:<12}" + "".join(f"{c:>27}" for c in row)
+              + f"  {pred.confidence[0, j]:.2f}/{pred.confidence[1, j]:.2f}")
+    angle = float(rotation_angle(kabsch(pred.joints[0], pred.joints[1]), r))
+    print(f"summary: 2 views, mean confidence {pred.confidence.mean():.2f}, "
+          f"views disagree by {angle:.1f}° of rotation (0° for a perfect estimator)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,98 @@
+"""The DetNet loss and its targets, shared by single-view pre-training and S2DHand adaptation.
+
+Targets (DESIGN.md "DetNet"): Gaussian heatmaps H* on the 32x32 grid at the 2D joints;
+delta targets D* = unit bone direction parent -> joint (zero for the root), and location
+targets L* = root-relative joints divided by the 0 -> 9 bone, both broadcast over the map.
+
+Loss, exactly as the reference sums it:
+    100 * Σ_j ½·mean_{b,pixels}((H_j - H*_j)²) + 1 * ||(D - D*) ⊙ H*||_F / B
+                                               + 10 * ||(L - L*) ⊙ H*||_F / B
+The heatmap term sums 21 per-joint halves, about 1050x the plain MSE over all joints; a
+plain 100x MSE is ten times too weak and stalls at the all-zero heatmap.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from handpose.crop import HEATMAP_SIZE, INPUT_SIZE
+from handpose.skeleton import PARENTS, REFERENCE_BONE, ROOT
+
+HEATMAP_SIGMA = 1.5  # in heatmap cells (4 crop px each)
+WEIGHTS = {"heatmap": 100.0, "delta": 1.0, "location": 10.0}
+_EPS = 1e-8
+
+
+class Targets(NamedTuple):
+    """heatmaps (B, 21, S, S); delta (B, 21, 3); location (B, 21, 3) (not yet broadcast)."""
+
+    heatmaps: torch.Tensor
+    delta: torch.Tensor
+    location: torch.Tensor
+
+
+class LossTerms(NamedTuple):
+    total: torch.Tensor
+    heatmap: torch.Tensor
+    delta: torch.Tensor
+    location: torch.Tensor
+
+
+def gaussian_heatmaps(uv: torch.Tensor, size: int = HEATMAP_SIZE, input_size: int = INPUT_SIZE,
+                      sigma: float = HEATMAP_SIGMA) -> torch.Tensor:
+    """Unnormalised Gaussians (peak 1) at 2D points. uv (B, J, 2) crop px -> (B, J, S, S).
+
+    The crop -> cell mapping is handpose.crop.crop_to_heatmap's (pixel-centre convention),
+    so a point at a cell centre peaks exactly on that cell. Points outside the crop give
+    only the tail that falls inside (zero far away), as the reference does.
+    """
+    scale = input_size / size
+    cells = (uv + 0.5) / scale - 0.5
+    grid = torch.arange(size, device=uv.device, dtype=uv.dtype)
+    dx = grid[None, None, None, :] - cells[..., 0, None, None]
+    dy = grid[None, None, :, None] - cells[..., 1, None, None]
+    return torch.exp(-(dx * dx + dy * dy) / (2.0 * sigma * sigma))
+
+
+def bone_directions(joints: torch.Tensor) -> torch.Tensor:
+    """Unit vector parent -> joint for every joint, zero for the root. (B, 21, 3) -> same."""
+    parents = torch.as_tensor(PARENTS, device=joints.device).clamp(min=0)
+    vec = joints - joints[:, parents]
+    norm = vec.norm(dim=-1, keepdim=True)
+    return torch.where(norm > _EPS, vec / norm.clamp(min=_EPS), torch.zeros_like(vec))
+
+
+def location_targets(joints: torch.Tensor, root: int = ROOT) -> torch.Tensor:
+    """Root-relative joints divided by the 0 -> 9 bone. (B, 21, 3) any unit -> scale-free."""
+    rel = joints - joints[:, root:root + 1]
+    a, b = REFERENCE_BONE
+    bone = (joints[:, b] - joints[:, a]).norm(dim=-1).clamp(min=_EPS)
+    return rel / bone[:, None, None]
+
+
+def make_targets(joints: torch.Tensor, uv: torch.Tensor | None = None,
+                 heatmaps: torch.Tensor | None = None, sigma: float = HEATMAP_SIGMA) -> Targets:
+    """DetNet targets from 3D joints (B, 21, 3) (camera frame, any unit) and either the 2D
+    points uv (B, 21, 2) in crop px or ready heatmaps (B, 21, S, S) (adaptation uses the
+    teacher's heatmaps)."""
+    if heatmaps is None:
+        if uv is None:
+            raise ValueError("make_targets needs uv or heatmaps")
+        heatmaps = gaussian_heatmaps(uv, sigma=sigma)
+    return Targets(heatmaps, bone_directions(joints), location_targets(joints))
+
+
+def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Tensor,
+                targets: Targets) -> LossTerms:
+    """The DetNet loss of one batch. heatmaps (B, 21, S, S); delta, location (B, 21, 3, S, S)."""
+    b = heatmaps.shape[0]
+    h_star = targets.heatmaps
+    # Σ_j ½ mean_{b,pixels}: mean over batch and pixels per joint, halved, summed over joints.
+    hm = (0.5 * ((heatmaps - h_star) ** 2).mean(dim=(0, 2, 3))).sum()
+    weight = h_star[:, :, None]  # (B, 21, 1, S, S), broadcast over the 3 coordinates
+    dm = torch.linalg.vector_norm((delta - targets.delta[..., None, None]) * weight) / b
+    lm = torch.linalg.vector_norm((location - targets.location[..., None, None]) * weight) / b
+    total = WEIGHTS["heatmap"] * hm + WEIGHTS["delta"] * dm + WEIGHTS["location"] * lm
+    return LossTerms(total, hm, dm, lm)

@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+import torch
+
+from adapter.detnet import build_detnet
+from adapter.loss import (bone_directions, detnet_loss, gaussian_heatmaps, location_targets,
+                          make_targets)
+from handpose.crop import crop_to_heatmap, heatmap_to_crop
+from tests.conftest import random_hand
+
+
+def test_heatmap_peak_sits_on_the_2d_point():
+    cells = torch.tensor([[[5.0, 7.0], [31.0, 0.0], [16.0, 20.0]]])  # (col, row)
+    uv = torch.from_numpy(heatmap_to_crop(cells.numpy()))
+    h = gaussian_heatmaps(uv)
+    for j, (col, row) in enumerate(cells[0].long().tolist()):
+        flat = int(h[0, j].argmax())
+        assert (flat % 32, flat // 32) == (col, row)
+        assert float(h[0, j, row, col]) == pytest.approx(1.0)
+    np.testing.assert_allclose(crop_to_heatmap(uv.numpy()), cells.numpy(), atol=1e-9)
+
+
+def test_location_target_of_root_is_zero_and_scale_free(rng):
+    joints = torch.from_numpy(random_hand(rng, 4) + 300.0)
+    loc = location_targets(joints)
+    torch.testing.assert_close(loc[:, 0], torch.zeros(4, 3, dtype=loc.dtype))
+    torch.testing.assert_close(loc[:, 9].norm(dim=-1), torch.ones(4, dtype=loc.dtype))
+    d = bone_directions(joints)
+    torch.testing.assert_close(d[:, 0], torch.zeros(4, 3, dtype=d.dtype))
+    torch.testing.assert_close(d[:, 1:].norm(dim=-1), torch.ones(4, 20, dtype=d.dtype))
+
+
+def test_heatmap_term_is_the_sum_of_per_joint_halves():
+    torch.manual_seed(0)
+    h = torch.rand(3, 21, 32, 32)
+    joints = torch.randn(3, 21, 3)
+    t = make_targets(joints, heatmaps=torch.rand(3, 21, 32, 32))
+    zeros = torch.zeros(3, 21, 3, 32, 32)
+    terms = detnet_loss(h, zeros, zeros, t)
+    plain_mse = ((h - t.heatmaps) ** 2).mean()
+    torch.testing.assert_close(terms.heatmap, 21 * 0.5 * plain_mse)
+    # and the location term is 10x the masked Frobenius norm over the batch size
+    expected_lm = torch.linalg.vector_norm((zeros - t.location[..., None, None]) * t.heatmaps[:, :, None]) / 3
+    torch.testing.assert_close(terms.location, expected_lm)
+    torch.testing.assert_close(terms.total, 100 * terms.heatmap + terms.delta + 10 * terms.location)
+
+
+def test_a_few_steps_lower_the_loss(rng):
+    torch.manual_seed(0)
+    model = build_detnet("light").train()
+    x = torch.rand(8, 3, 128, 128) - 0.5
+    joints = torch.from_numpy(random_hand(rng, 8)).float()
+    uv = torch.rand(8, 21, 2) * 127
+    targets = make_targets(joints, uv)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(6):
+        out = model(x)
+        loss = detnet_loss(out.heatmaps, out.delta, out.location, targets).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.8 * losses[0]
