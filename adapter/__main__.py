@@ -7,6 +7,8 @@ import sys
 
 COMMANDS = {
     "demo": ("adapter.demo", "DetNet on a real stereo pair, per-view and fused joints"),
+    "pretrain": ("adapter.pretrain", "single-view supervised pre-training of DetNet"),
+    "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
 }
 
 

@@ -82,6 +82,12 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
     return np.concatenate([a_inv, -(a_inv @ affine[..., :, 2:])], -1)
 
 
+def crop_to_full(uv_crop: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Crop px (..., N, 2) -> full-image px, inverting each sample's full -> crop affine
+    (..., 2, 3). Epipolar geometry lives in the full image, never in the crop."""
+    return apply_affine(invert_affine(affine), uv_crop)
+
+
 def crop_image(image: np.ndarray, box: np.ndarray, size: int = INPUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
     """Cut and resize the box of an image (H, W[, C]) uint8 to size x size (bilinear,
     black outside the image). Returns (crop, affine full -> crop)."""

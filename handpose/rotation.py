@@ -36,6 +36,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from handpose.crop import apply_affine as full_to_crop, crop_to_full, invert_affine
 from handpose.geometry import axis_angle_to_matrix, kabsch, mean_rotation, rotation_angle, wrist_align
 from handpose.skeleton import ROOT
 
@@ -128,27 +129,6 @@ def robust_mean_rotation(rotations: np.ndarray, weights: np.ndarray | None = Non
 
 
 # --------------------------------------------------------------------------- 2D helpers
-
-def invert_affine(m: np.ndarray) -> np.ndarray:
-    """Inverse of 2x3 affine transforms (..., 2, 3) -> (..., 2, 3)."""
-    m = np.asarray(m, dtype=np.float64)
-    a_inv = np.linalg.inv(m[..., :, :2])
-    return np.concatenate([a_inv, -(a_inv @ m[..., :, 2:])], -1)
-
-
-def full_to_crop(uv: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """Full-image pixels (..., P, 2) -> crop pixels with each sample's full->crop affine
-    m (..., 2, 3) (the matrix given to cv2.warpAffine to cut the crop)."""
-    uv = np.asarray(uv, dtype=np.float64)
-    m = np.asarray(m, dtype=np.float64)
-    return uv @ np.swapaxes(m[..., :, :2], -1, -2) + m[..., None, :, 2]
-
-
-def crop_to_full(uv_crop: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """Crop pixels (..., P, 2) -> full-image pixels, inverting each sample's full->crop
-    affine m (..., 2, 3). Epipolar geometry lives in the full image, never in the crop."""
-    return full_to_crop(uv_crop, invert_affine(m))
-
 
 def _undistort(uv: np.ndarray, k: np.ndarray, dist: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (P, 2) -> (undistorted pixels (P, 2), normalised coordinates (P, 2))."""

@@ -1,0 +1,63 @@
+import os
+import signal
+
+import numpy as np
+import torch
+
+from adapter.checkpoint import load_checkpoint
+from adapter.pretrain import CropSet, PretrainConfig, lr_factor, pretrain, stop_on_signal
+
+
+def dot_crops(n: int = 64, seed: int = 0) -> CropSet:
+    """Learnable toy crops: each joint is a bright dot at its 2D label."""
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(12, 116, size=(n, 21, 2)).astype(np.float32)
+    images = np.full((n, 3, 128, 128), 40, np.uint8)
+    for i in range(n):
+        for j, (u, v) in enumerate(uv[i]):
+            images[i, :, int(v) - 1:int(v) + 2, int(u) - 1:int(u) + 2] = 120 + 6 * j
+    joints = np.concatenate([uv - 64, rng.uniform(-20, 20, size=(n, 21, 1))], -1).astype(np.float32) + [0, 0, 400]
+    return CropSet(torch.from_numpy(images), torch.from_numpy(uv), torch.from_numpy(joints))
+
+
+def _cfg(tmp_path, **kw) -> PretrainConfig:
+    base = dict(out=str(tmp_path / "run"), epochs=2, batch_size=16, warmup_steps=2, bf16=False, seed=3)
+    base.update(kw)
+    return PretrainConfig(**base)
+
+
+def test_a_few_steps_lower_the_loss(tmp_path):
+    summary = pretrain(_cfg(tmp_path, epochs=4, augment=False), crops=dot_crops())
+    losses = [h["loss"] for h in summary["history"]]
+    assert summary["finished"] and len(losses) == 4
+    assert losses[-1] < 0.85 * losses[0]
+    model, payload = load_checkpoint(summary["checkpoint"], trunk="light")
+    assert payload["reference_bone_mm"] > 0
+    assert payload["pretrain_config"]["epochs"] == 4
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    crops = dot_crops()
+    full = pretrain(_cfg(tmp_path / "a"), crops=crops)
+    part = pretrain(_cfg(tmp_path / "b", stop_after=5), crops=crops)  # stops mid-epoch 2 (4 steps/epoch)
+    assert not part["finished"] and "checkpoint" not in part
+    resumed = pretrain(_cfg(tmp_path / "b"), resume=True, crops=crops)
+    assert resumed["finished"]
+    a, _ = load_checkpoint(full["checkpoint"])
+    b, _ = load_checkpoint(resumed["checkpoint"])
+    for (key, ta), tb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(ta, tb), key
+    assert [h["loss"] for h in full["history"]] == [h["loss"] for h in resumed["history"]]
+
+
+def test_sigterm_becomes_a_clean_stop_flag():
+    with stop_on_signal() as flag:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert flag["stop"]
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def test_learning_rate_schedule():
+    assert lr_factor(0, 100, 10, 0.05) == 0.1
+    assert lr_factor(10, 100, 10, 0.05) == 1.0
+    assert abs(lr_factor(100, 100, 10, 0.05) - 0.05) < 1e-12
