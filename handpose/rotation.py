@@ -36,14 +36,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from handpose.crop import apply_affine as full_to_crop, crop_to_full, invert_affine
+from handpose.crop import crop_to_full, invert_affine
 from handpose.geometry import axis_angle_to_matrix, kabsch, mean_rotation, rotation_angle, wrist_align
 from handpose.skeleton import ROOT
 
 _EPS = 1e-12
 
 __all__ = [
-    "so3_log", "so3_exp", "robust_mean_rotation", "invert_affine", "crop_to_full", "full_to_crop",
+    "so3_log", "so3_exp", "robust_mean_rotation", "invert_affine", "crop_to_full",
     "sampson_distance", "Rotation3D", "Epipolar", "Combined", "RotationReport",
     "rotation_from_3d", "rotation_from_epipolar", "estimate_rotation",
 ]

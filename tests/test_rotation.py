@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from handpose.geometry import axis_angle_to_matrix, mean_rotation, rotation_angle
-from handpose.rotation import (crop_to_full, estimate_rotation, full_to_crop, invert_affine,
-                               robust_mean_rotation, rotation_from_3d, rotation_from_epipolar,
+from handpose.crop import apply_affine, crop_to_full, invert_affine
+from handpose.rotation import (estimate_rotation, robust_mean_rotation, rotation_from_3d, rotation_from_epipolar,
                                so3_exp, so3_log)
 
 K1 = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -243,7 +243,7 @@ def test_crop_to_full_round_trip(rng):
         ms.append(m)
     ms = np.stack(ms)
     uv = rng.uniform(0, 640, (n, 21, 2))
-    crop = full_to_crop(uv, ms)
+    crop = apply_affine(ms, uv)
     for i in range(n):  # same as OpenCV's own mapping
         np.testing.assert_allclose(crop[i], cv2.transform(uv[i][:, None], ms[i])[:, 0], atol=1e-9)
         np.testing.assert_allclose(invert_affine(ms[i]), cv2.invertAffineTransform(ms[i]), atol=1e-9)
