@@ -282,6 +282,8 @@ def forward_kinematics(shape: HandShape, a: Articulation) -> np.ndarray:
     palm[13, 2] += 5.0 * a.cup * shape.scale
     palm[17, 2] += 13.0 * a.cup * shape.scale
     palm[5, 2] += 2.0 * a.cup * shape.scale
+    for b in (5, 13, 17):  # the metacarpals rotate, they do not stretch
+        palm[b] *= shape.bones[b] / np.linalg.norm(palm[b])
     for i, base in enumerate(FINGER_BASES_NO_THUMB):
         j[base] = palm[base]
         frame = _rot_z(-(REST_SPREAD[base] + a.abduction[i]))  # +Z rotation moves Y toward -X
