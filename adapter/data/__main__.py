@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of poses taken from the real STB articulations (default 0.5)")
     s.add_argument("--object-prob", type=float, default=None,
                    help="probability of an occluding object (default 0.2 headset, 0.15 source)")
+    s.add_argument("--color", choices=("gray", "rgb"), default=None,
+                   help="image colour (default: gray for headset, rgb for source); gray "
+                        "crops are stored as single-channel PNGs, loaded as 3 channels")
     s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     s.add_argument("--force", action="store_true", help="replace an existing data set")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

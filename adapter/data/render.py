@@ -535,12 +535,14 @@ def _fractal(rng: np.random.Generator, size: int, octaves: int = 4) -> np.ndarra
     return out / total
 
 
-def background(rng: np.random.Generator, size: int, domain: str) -> np.ndarray:
+def background(rng: np.random.Generator, size: int, domain: str, gray: bool | None = None
+               ) -> np.ndarray:
     """(size, size, 3) float32 in [0, 1]: a procedural cluttered scene. Headset: grey and
     dim (the IR illuminator lights the near hand, not the room); source: colourful."""
-    gray = domain == "headset"
+    dim = domain == "headset"
+    gray = dim if gray is None else gray
     if gray:
-        base = np.full(3, rng.uniform(0.03, 0.45))
+        base = np.full(3, rng.uniform(0.03, 0.45) if dim else rng.uniform(0.05, 0.95))
     else:
         base = rng.uniform(0.05, 0.95, 3)
     img = np.empty((size, size, 3), np.float32)
@@ -713,7 +715,7 @@ def render_view(scene: Scene, R: np.ndarray, t: np.ndarray, K: np.ndarray,
     light = sample_lighting(rng, domain)
     depth_ref = float(np.median(joints[:, 2]))
     col = shade(t_hit, idx, normal, rd, prims, axes, joints[0], scene.look, light, depth_ref)
-    bg = background(rng, size, domain)
+    bg = background(rng, size, domain, gray=scene.look.gray)
     hit = (idx >= 0).reshape(size, size)
     img = bg.copy()
     img[hit] = col.reshape(size, size, 3)[hit].astype(np.float32)

@@ -89,7 +89,8 @@ def build_scene(joints: np.ndarray, shape: HandShape, side: str, forearm_dir: np
 
 def sample_headset_scene(rng: np.random.Generator, rig: Rig, side: str = "right",
                          stb_fraction: float = 0.5, object_prob: float = 0.2,
-                         margin: float = 6.0, tries: int = 60) -> tuple[Scene, str]:
+                         margin: float = 6.0, tries: int = 60, gray: bool = True
+                         ) -> tuple[Scene, str]:
     """One synchronised frame of the rig: (scene in headset coordinates, pose kind).
 
     The placement is rejection-sampled (batches of 32 candidates, hand orientation and
@@ -120,7 +121,7 @@ def sample_headset_scene(rng: np.random.Generator, rig: Rig, side: str = "right"
                 objs = _objects(rng, centre, -centre, object_prob)
                 objs = [o for o in objs if all(
                     _clear_of_camera(o, cam.centre) for cam in rig.cameras)]
-                scene = build_scene(joints, shape, side, fore[i], rng, gray=True,
+                scene = build_scene(joints, shape, side, fore[i], rng, gray=gray,
                                     objects=objs)
                 return scene, kind
     raise PlacementError(f"no placement of the hand fits every camera of rig {rig.name!r}")
@@ -143,7 +144,8 @@ def sample_source_camera(rng: np.random.Generator) -> np.ndarray:
 
 def sample_source_scene(rng: np.random.Generator, side: str, stb_fraction: float = 0.5,
                         object_prob: float = 0.15, ego_fraction: float = 0.4,
-                        tries: int = 60) -> tuple[Scene, np.ndarray, str, str]:
+                        tries: int = 60, gray: bool = False
+                        ) -> tuple[Scene, np.ndarray, str, str]:
     """One source sample: (scene in camera coordinates, K, pose kind, view kind).
 
     view kind 'third' (any orientation, 30-90 cm away, anywhere in the image) or 'ego'
@@ -187,7 +189,7 @@ def sample_source_scene(rng: np.random.Generator, side: str, stb_fraction: float
                 centre = 0.5 * (joints[0] + joints[9])
                 objs = [o for o in _objects(rng, centre, -centre, object_prob)
                         if _clear_of_camera(o, np.zeros(3))]
-                scene = build_scene(joints, shape, side, fore[i], rng, gray=False,
+                scene = build_scene(joints, shape, side, fore[i], rng, gray=gray,
                                     objects=objs)
                 return scene, K, kind, "ego" if ego else "third"
     raise PlacementError("no placement of the hand fits the source camera")

@@ -56,6 +56,11 @@ class Config:
     object_prob: float | None = None
     workers: int = 1
     png_compression: int = 3
+    gray: bool | None = None         # None: the domain's default (headset gray, source RGB)
+
+    @property
+    def is_gray(self) -> bool:
+        return self.domain == "headset" if self.gray is None else self.gray
 
 
 def split_sizes(total: int, test_frac: float, train_frac: float | None, domain: str
@@ -116,7 +121,7 @@ def render_headset_frame(cfg: Config, split: str, frame: int) -> list[dict]:
     rng = sample_rng(cfg.seed, "headset", frame)
     side = "left" if rng.uniform() < cfg.left_fraction else "right"
     kw = {} if cfg.object_prob is None else {"object_prob": cfg.object_prob}
-    scene, pose = sample_headset_scene(rng, rig, side, cfg.stb_fraction, **kw)
+    scene, pose = sample_headset_scene(rng, rig, side, cfg.stb_fraction, gray=cfg.is_gray, **kw)
     records = []
     for ci, cam in enumerate(rig.cameras):
         view = render_view(scene, cam.R, cam.t, cam.K, (cam.width, cam.height), "headset",
@@ -132,7 +137,8 @@ def render_source_sample(cfg: Config, split: str, index: int) -> list[dict]:
     rng = sample_rng(cfg.seed, "source", index)
     side = "left" if rng.uniform() < cfg.left_fraction else "right"
     kw = {} if cfg.object_prob is None else {"object_prob": cfg.object_prob}
-    scene, K, pose, kind = sample_source_scene(rng, side, cfg.stb_fraction, **kw)
+    scene, K, pose, kind = sample_source_scene(rng, side, cfg.stb_fraction, gray=cfg.is_gray,
+                                               **kw)
     view = render_view(scene, np.eye(3), np.zeros(3), K, (640, 480), "source",
                        sample_rng(cfg.seed, "source", index, 0))
     rel = f"{split}/images/{index:06d}_cam.png"
@@ -251,11 +257,11 @@ def generate(cfg: Config, progress: bool = True) -> dict:
         "seed": cfg.seed,
         "splits": counts,
         "crop_size": 128,
-        "channels": 1 if cfg.domain == "headset" else 3,
+        "channels": 1 if cfg.is_gray else 3,
         "cameras": _rig(cfg.rig).names if cfg.domain == "headset" else ["cam"],
         "rig": cfg.rig,
         "options": {"left_fraction": cfg.left_fraction, "stb_fraction": cfg.stb_fraction,
-                    "object_prob": cfg.object_prob},
+                    "object_prob": cfg.object_prob, "gray": cfg.is_gray},
         "labels_note": ("adapt: labels are stored for evaluation only; PairDataset never "
                         "yields them" if cfg.domain == "headset" else "all splits labelled"),
     }
@@ -282,7 +288,8 @@ def config_from_args(args) -> Config:
                   left_fraction=args.left_frac if args.left_frac is not None else (
                       0.0 if args.domain == "headset" else 0.5),
                   stb_fraction=args.stb_frac, object_prob=args.object_prob,
-                  workers=args.workers or (os.cpu_count() or 1))
+                  workers=args.workers or (os.cpu_count() or 1),
+                  gray=None if args.color is None else args.color == "gray")
 
 
 def main_synth(args) -> int:
