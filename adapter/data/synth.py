@@ -295,7 +295,12 @@ def config_from_args(args) -> Config:
 def main_synth(args) -> int:
     cfg = config_from_args(args)
     if args.force and Path(cfg.out).exists():
-        shutil.rmtree(cfg.out)
+        out = Path(cfg.out)
+        # Only ever delete a generated set (or an empty folder), never an arbitrary folder.
+        if not (out / "meta.json").exists() and any(out.iterdir()):
+            raise FileExistsError(f"{out} is not a generated data set (no meta.json); "
+                                  "refusing to delete it with --force")
+        shutil.rmtree(out)
     meta = generate(cfg, progress=not args.quiet)
     crops = sum(s["crops"] for s in meta["splits"].values())
     el = meta["_elapsed_s"]
