@@ -294,3 +294,40 @@ def test_contact_sheet(tiny_sets, tmp_path):
                 "--by-camera", "--rows", "1", "--out", str(out)]) == 0
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] > 4 * 128
+
+
+def test_rendered_hand_lies_under_its_labels():
+    """Visible joints fall on hand pixels of the depth buffer (image and labels aligned),
+    and the depth there is near the joint's."""
+    from adapter.data.render import render_view
+    from adapter.data.scenes import sample_headset_scene, sample_source_scene
+
+    rig = load_rig(RIGS / "headset1.json")
+    views = []
+    for i in range(3):
+        scene, _ = sample_headset_scene(np.random.default_rng(i), rig)
+        cam = rig.cameras[i]
+        views.append(render_view(scene, cam.R, cam.t, cam.K, (cam.width, cam.height),
+                                 "headset", np.random.default_rng(10 + i)))
+        scene, K, _, _ = sample_source_scene(np.random.default_rng(i), "left")
+        views.append(render_view(scene, np.eye(3), np.zeros(3), K, (640, 480), "source",
+                                 np.random.default_rng(20 + i)))
+    checked = 0
+    for v in views:
+        assert v.image.dtype == np.uint8 and v.image.shape[:2] == (128, 128)
+        for j in np.flatnonzero(v.visible):
+            u, w = np.clip(np.round(v.uv[j]).astype(int), 1, 126)
+            patch = v.depth[w - 1:w + 2, u - 1:u + 2]
+            assert np.isfinite(patch).any()
+            dist = np.linalg.norm(v.joints_cam[j])
+            assert np.nanmin(np.where(np.isfinite(patch), np.abs(patch - dist), np.nan)) < 30
+            checked += 1
+    assert checked > 40
+
+
+def test_source_domain_is_deterministic(tmp_path):
+    args = ["synth", "--domain", "source", "--count", "2", "--test-frac", "0", "--quiet",
+            "--workers", "1", "--seed", "5"]
+    assert cli(args + ["--out", str(tmp_path / "a")]) == 0
+    assert cli(args + ["--out", str(tmp_path / "b")]) == 0
+    assert _tree_bytes(tmp_path / "a") == _tree_bytes(tmp_path / "b")
