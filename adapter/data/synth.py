@@ -26,7 +26,7 @@ import numpy as np
 
 from .render import View, render_view
 from .rig import Rig, load_rig, parse_rig
-from .scenes import sample_headset_scene, sample_source_scene
+from .scenes import PlacementError, sample_headset_scene, sample_source_scene
 
 GENERATOR_VERSION = "1.0.0"
 DOMAINS = ("source", "headset")
@@ -81,12 +81,18 @@ def split_sizes(total: int, test_frac: float, train_frac: float | None, domain: 
     return {"train": total - n_test, "test": n_test}
 
 
-def sample_rng(seed: int, domain: str, index: int, camera: int | None = None
-               ) -> np.random.Generator:
-    """The generator of sample `index` (and of one of its cameras): independent of order."""
+_ATTEMPTS = 5  # a sample whose placement fails (rare) is redrawn from a derived seed
+
+
+def sample_rng(seed: int, domain: str, index: int, camera: int | None = None,
+               retry: int = 0) -> np.random.Generator:
+    """The generator of sample `index` (and of one of its cameras): independent of order.
+    retry > 0: the derived generator of a redraw after a failed placement."""
     key = [int(seed), _DOMAIN_CODE[domain], int(index)]
     if camera is not None:
         key.append(int(camera) + 1)
+    elif retry:
+        key += [0, int(retry)]
     return np.random.default_rng(np.random.SeedSequence(key))
 
 
@@ -118,10 +124,17 @@ def _rig(spec: dict) -> Rig:
 def render_headset_frame(cfg: Config, split: str, frame: int) -> list[dict]:
     """Render one synchronised frame for every camera of the rig; write its PNGs."""
     rig = _rig(cfg.rig)
-    rng = sample_rng(cfg.seed, "headset", frame)
-    side = "left" if rng.uniform() < cfg.left_fraction else "right"
     kw = {} if cfg.object_prob is None else {"object_prob": cfg.object_prob}
-    scene, pose = sample_headset_scene(rng, rig, side, cfg.stb_fraction, gray=cfg.is_gray, **kw)
+    for attempt in range(_ATTEMPTS):
+        rng = sample_rng(cfg.seed, "headset", frame, retry=attempt)
+        side = "left" if rng.uniform() < cfg.left_fraction else "right"
+        try:
+            scene, pose = sample_headset_scene(rng, rig, side, cfg.stb_fraction,
+                                               gray=cfg.is_gray, **kw)
+            break
+        except PlacementError:
+            if attempt == _ATTEMPTS - 1:
+                raise
     records = []
     for ci, cam in enumerate(rig.cameras):
         view = render_view(scene, cam.R, cam.t, cam.K, (cam.width, cam.height), "headset",
@@ -134,11 +147,17 @@ def render_headset_frame(cfg: Config, split: str, frame: int) -> list[dict]:
 
 def render_source_sample(cfg: Config, split: str, index: int) -> list[dict]:
     """Render one labelled single-view crop of the source domain; write its PNG."""
-    rng = sample_rng(cfg.seed, "source", index)
-    side = "left" if rng.uniform() < cfg.left_fraction else "right"
     kw = {} if cfg.object_prob is None else {"object_prob": cfg.object_prob}
-    scene, K, pose, kind = sample_source_scene(rng, side, cfg.stb_fraction, gray=cfg.is_gray,
-                                               **kw)
+    for attempt in range(_ATTEMPTS):
+        rng = sample_rng(cfg.seed, "source", index, retry=attempt)
+        side = "left" if rng.uniform() < cfg.left_fraction else "right"
+        try:
+            scene, K, pose, kind = sample_source_scene(rng, side, cfg.stb_fraction,
+                                                       gray=cfg.is_gray, **kw)
+            break
+        except PlacementError:
+            if attempt == _ATTEMPTS - 1:
+                raise
     view = render_view(scene, np.eye(3), np.zeros(3), K, (640, 480), "source",
                        sample_rng(cfg.seed, "source", index, 0))
     rel = f"{split}/images/{index:06d}_cam.png"
