@@ -31,7 +31,7 @@ from handpose.crop import INPUT_SIZE
 from .hand_model import hand_frame
 
 # Part ids of primitives (for albedo and for the tests).
-SKIN, NAIL_FREE, FOREARM, SLEEVE, OBJECT = 0, 1, 2, 3, 4
+SKIN, FOREARM, SLEEVE, OBJECT = 0, 2, 3, 4
 VISIBILITY_TOLERANCE_MM = 6.0
 
 

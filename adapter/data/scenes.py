@@ -16,7 +16,7 @@ from handpose.geometry import axis_angle_to_matrix
 
 from .hand_model import (HandShape, egocentric_orientation, egocentric_position, mirror_hand,
                          place, random_rotation, sample_pose, sample_shape)
-from .render import (OBJECT, SKIN, SLEEVE, FOREARM, Primitives, Scene, hand_primitives,
+from .render import (OBJECT, SLEEVE, FOREARM, Primitives, Scene, hand_primitives,
                      sample_appearance)
 from .rig import Rig, ypr_to_matrix
 
