@@ -2,7 +2,7 @@
 one fixed camera pair from unlabeled image pairs, without camera parameters.
 
     python -m adapter adapt --checkpoint models/pretrained/detnet_light.pt \
-        --data data/h1 --cams cam0 cam1 --out runs/adapt_h1_cam0_cam1
+        --data data/h1 --cams top_left top_right --out runs/adapt_h1_tl_tr
 
 The loop, in the paper's order, for every batch of pairs (x1, x2):
   1. the momentum teacher H(θ̄) predicts both views (joints, heatmaps, confidences);
@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from adapter import s2dhand
-from adapter.checkpoint import load_checkpoint, save_checkpoint
+from adapter.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from adapter.detnet import DetNet
 from adapter.loss import detnet_loss, make_targets
 from adapter.pretrain import epoch_batches, stop_on_signal
@@ -46,7 +46,7 @@ class AdaptConfig:
     checkpoint: str = "models/pretrained/detnet_light.pt"
     data: str = "data/h1"
     split: str = "adapt"
-    cams: tuple[str, str] = ("cam0", "cam1")
+    cams: tuple[str, str] = ("top_left", "top_right")
     out: str = "runs/adapt"
     epochs: int = 3
     batch_size: int = 32
@@ -80,11 +80,20 @@ class PairSet:
         return (self.images1[index].float() / 255.0 - 0.5, self.images2[index].float() / 255.0 - 0.5)
 
 
-def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> PairSet:
-    """Decode the unlabeled pairs of one camera pair into memory (labels are never opened)."""
-    from adapter.data.datasets import PairDataset
+def open_pairs(root: str, split: str, cams: tuple[str, str]):
+    """The unlabeled pair loader for `root`: a generated headset set (its `split`, cameras
+    `cams`, opened with labels=False) or a plain folder of pairs (view1/NAME.png beside
+    view2/NAME.png, hand crops). Either way no label is ever read."""
+    from adapter.data.datasets import FolderPairDataset, PairDataset
 
-    ds = PairDataset(root, split, cams[0], cams[1], labels=False)
+    if (Path(root) / "view1").is_dir():
+        return FolderPairDataset(root)
+    return PairDataset(root, split, cams[0], cams[1], labels=False)
+
+
+def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> PairSet:
+    """Decode the unlabeled pairs of one camera pair into memory."""
+    ds = open_pairs(root, split, cams)
     n = len(ds) if not limit else min(limit, len(ds))
     im1, im2, frames = [], [], []
     for i in tqdm(range(n), desc=f"loading pairs {cams[0]}-{cams[1]}", unit="pair", leave=False):
@@ -143,7 +152,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
     last = out / "last.pt"
     start_epoch, start_step, history, steps_log, elapsed = 0, 0, [], [], 0.0
     if resume and last.exists():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        state = read_checkpoint(last)
         student.load_state_dict(state["state_dict"])
         teacher.load_state_dict(state["teacher"])
         opt.load_state_dict(state["optimizer"])
@@ -185,7 +194,8 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 j2, c2, h2 = teacher_predict(teacher, x2, cfg.bf16)
                 # 2. pseudo-labels (ABM + RGR) with the current R
                 y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
-                                               use_abm=cfg.use_abm, use_rgr=cfg.use_rgr)
+                                               use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
+                                               iters=cfg.rgr_iters)
                 targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([h1, h2]))
                 # 3. student step on both views
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):

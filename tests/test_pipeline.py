@@ -1,0 +1,104 @@
+"""End to end on tiny generated sets: render -> pre-train -> evaluate (-> adapt, test_adapt)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapter.data.__main__ import main as data_cli
+from adapter.evaluate import main as evaluate_cli
+from adapter.pretrain import PretrainConfig, pretrain
+
+RIGS = Path(__file__).resolve().parent.parent / "rigs"
+
+
+@pytest.fixture(scope="session")
+def tiny_sets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    assert data_cli(["synth", "--domain", "source", "--count", "40", "--test-frac", "0", "--out",
+                     str(root / "source"), "--workers", "1", "--quiet", "--seed", "5"]) == 0
+    assert data_cli(["synth", "--domain", "headset", "--rig", str(RIGS / "headset1.json"), "--frames", "40",
+                     "--test-frac", "0.25", "--train-frac", "0", "--out", str(root / "h1"),
+                     "--workers", "1", "--quiet", "--seed", "5"]) == 0
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_sets):
+    summary = pretrain(PretrainConfig(data=(str(tiny_sets / "source"),), out=str(tiny_sets / "pre"),
+                                      epochs=1, batch_size=8, warmup_steps=1, bf16=False))
+    return Path(summary["checkpoint"])
+
+
+def test_evaluate_reports_every_camera_pair(tiny_sets, tiny_model, tmp_path, capsys):
+    out = tmp_path / "baseline"
+    assert evaluate_cli(["--checkpoint", str(tiny_model), "--data", str(tiny_sets / "h1"),
+                         "--out", str(out)]) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    report = record["reports"]["h1"]
+    assert len(report["cameras"]) == 4 and len(report["pairs"]) == 6
+    for pair in report["pairs"].values():
+        assert pair["frames"] == 10
+        assert pair["mono_m"] > 0 and pair["dual_m"] > 0
+        assert 0 <= pair["r_error_deg"] <= 180
+        assert 0 < pair["r_true_angle_deg"] < 90  # the rig's neighbouring cameras
+    assert "| mean |" in out.with_suffix(".md").read_text()
+    assert "summary h1: Mono-M" in capsys.readouterr().out
+
+
+def _pairs_without_labels(tiny_sets, dst: Path) -> Path:
+    """The adapt split of cam pair (top_left, top_right) as a bare folder of pairs: images
+    only, no annotation file anywhere, so adaptation cannot read a label even by mistake."""
+    import shutil
+
+    import numpy as np
+
+    from adapter.data.datasets import load_annotations
+
+    root = tiny_sets / "h1"
+    ann = load_annotations(root, "adapt")
+    for view, cam in (("view1", "top_left"), ("view2", "top_right")):
+        (dst / view).mkdir(parents=True)
+        for image, camera, frame in zip(ann["image"], ann["camera"], ann["frame"]):
+            if camera == cam:
+                shutil.copy(root / str(image), dst / view / f"{int(frame):06d}.png")
+    assert not list(dst.rglob("*.npz")) and np.unique(ann["camera"]).size == 4
+    return dst
+
+
+def test_adaptation_on_unlabeled_pairs_lowers_the_pseudo_label_loss(tiny_sets, tiny_model, tmp_path):
+    from adapter.adapt import AdaptConfig, adapt
+    from adapter.checkpoint import load_checkpoint
+
+    folder = _pairs_without_labels(tiny_sets, tmp_path / "pairs")
+    cfg = AdaptConfig(checkpoint=str(tiny_model), data=str(folder), out=str(tmp_path / "run"),
+                      epochs=2, batch_size=8, n_init=1000, bf16=False, rgr_iters=5)
+    summary = adapt(cfg)
+    assert summary["finished"] and summary["pairs"] == 30
+    first, last = summary["history"][0]["loss"], summary["history"][-1]["loss"]
+    assert last < first
+    model, payload = load_checkpoint(summary["checkpoint"])
+    r = payload["rotation"].numpy()
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+    assert payload["n_pairs"] == 30 and len(payload["pairs_fingerprint"]) == 64
+
+
+def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
+    import torch
+
+    from adapter.adapt import AdaptConfig, adapt, load_pairs
+    from adapter.checkpoint import load_checkpoint
+
+    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    base = dict(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
+                epochs=2, batch_size=8, bf16=False, rgr_iters=3)
+    full = adapt(AdaptConfig(out=str(tmp_path / "a"), **base), pairs=pairs)
+    part = adapt(AdaptConfig(out=str(tmp_path / "b"), stop_after=4, **base), pairs=pairs)
+    assert not part["finished"]
+    resumed = adapt(AdaptConfig(out=str(tmp_path / "b"), **base), resume=True, pairs=pairs)
+    a, pa = load_checkpoint(full["checkpoint"])
+    b, pb = load_checkpoint(resumed["checkpoint"])
+    for (key, ta), tb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(ta, tb), key
+    assert torch.equal(pa["rotation"], pb["rotation"])
