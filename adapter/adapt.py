@@ -110,7 +110,7 @@ def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> 
 def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Wrist-aligned scale-free joints (B, 21, 3), confidences (B, 21), heatmaps (B, 21, S, S)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        out = model(x)
+        out = model(x.contiguous(memory_format=torch.channels_last))
     joints = out.joints.float()
     return joints - joints[:, :1], out.confidence.float(), out.heatmaps.float()
 
@@ -146,6 +146,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
     bone_mm = float(payload.get("reference_bone_mm", 80.0))
+    student.to(memory_format=torch.channels_last)  # 25% faster bf16 convolutions here
     teacher = copy.deepcopy(student).eval()
     student.train()
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
@@ -199,7 +200,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([h1, h2]))
                 # 3. student step on both views
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    pred = student(torch.cat([x1, x2]))
+                    pred = student(torch.cat([x1, x2]).contiguous(memory_format=torch.channels_last))
                 terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets)
                 opt.zero_grad(set_to_none=True)
                 terms.total.backward()

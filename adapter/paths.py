@@ -8,8 +8,10 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = REPO_ROOT / "models"
 DEFAULT_CHECKPOINT = MODELS_DIR / "pretrained" / "detnet_light.pt"
+SHARED_ENV = "S2DHAND_SHARED"
 
 
 def shared_dir() -> Path:
     """The project's shared folder (holds data/, paper/): $S2DHAND_SHARED, else ../shared."""
-    return Path(os.environ.get("S2DHAND_SHARED", REPO_ROOT.parent / "shared"))
+    env = os.environ.get(SHARED_ENV)
+    return Path(env) if env else REPO_ROOT.parent / "shared"

@@ -184,10 +184,12 @@ def test_stb_articulations_are_right_hands_in_project_order():
 
 
 def test_shared_dir_env_override(monkeypatch, tmp_path):
-    monkeypatch.setenv(hm.SHARED_ENV, str(tmp_path))
-    assert hm.shared_dir() == tmp_path
-    monkeypatch.delenv(hm.SHARED_ENV)
-    assert hm.shared_dir() == hm.REPO_ROOT.parent / "shared"
+    from adapter import paths
+
+    monkeypatch.setenv(paths.SHARED_ENV, str(tmp_path))
+    assert paths.shared_dir() == tmp_path
+    monkeypatch.delenv(paths.SHARED_ENV)
+    assert paths.shared_dir() == paths.REPO_ROOT.parent / "shared"
 
 
 def test_random_poses_respect_limits_and_bone_lengths():

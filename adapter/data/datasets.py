@@ -27,10 +27,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, IterableDataset
 
-from handpose.crop import INPUT_SIZE, normalise_image
+from handpose import crop
+from handpose.crop import INPUT_SIZE, crop_image, normalise_image
 from handpose.skeleton import mirror_uv
 
-from .render import crop_affine
 from .rig import parse_rig, relative_rotation
 
 LABEL_KEYS_SINGLE = ("joints", "uv", "visible")
@@ -78,21 +78,9 @@ def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(normalise_image(img)))
 
 
-def crop_image(img: np.ndarray, box, size: int = INPUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
-    """Crop a square box (x0, y0, x1, y1) of a full image to size x size (zero padding
-    outside the image); returns (crop, affine full -> crop (2, 3))."""
-    a = crop_affine(np.asarray(box, dtype=np.float64), size)
-    crop = cv2.warpAffine(img, a, (size, size), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return crop, a
-
-
 def square_box(box, margin: float = 1.0) -> np.ndarray:
     """A box (x0, y0, x1, y1) -> the square of side max(w, h) * margin, same centre."""
-    x0, y0, x1, y1 = [float(v) for v in box]
-    side = max(x1 - x0, y1 - y0) * margin
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+    return crop.square_box(np.reshape(np.asarray(box, dtype=np.float64), (2, 2)), margin)
 
 
 def resize_crop(img: np.ndarray, size: int = INPUT_SIZE) -> np.ndarray:

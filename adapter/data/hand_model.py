@@ -24,22 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from adapter.paths import shared_dir
 from handpose.geometry import axis_angle_to_matrix
 from handpose.skeleton import NUM_JOINTS, PARENTS
 
 # ---------------------------------------------------------------------------------------
 # Shared data
 # ---------------------------------------------------------------------------------------
-
-SHARED_ENV = "S2DHAND_SHARED"
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def shared_dir() -> Path:
-    """The shared data folder: $S2DHAND_SHARED if set, else <repo root>/../shared."""
-    env = os.environ.get(SHARED_ENV)
-    return Path(env) if env else REPO_ROOT.parent / "shared"
-
 
 # STB order -> this project's order. STB: 0 palm centre, 1-4 little, 5-8 ring, 9-12 middle,
 # 13-16 index, 17-20 thumb, MCP first, tip last. Entry j is the STB index of our joint j

@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from handpose.crop import INPUT_SIZE
+from handpose.crop import INPUT_SIZE, apply_affine
+from handpose.crop import box_to_affine as crop_affine
 
 from .hand_model import hand_frame
 
@@ -322,21 +323,6 @@ def occlusion(prims: Primitives, joints_cam: np.ndarray, radii: np.ndarray) -> n
 # ---------------------------------------------------------------------------------------
 # Crops
 # ---------------------------------------------------------------------------------------
-
-
-def crop_affine(box: np.ndarray, size: int = INPUT_SIZE) -> np.ndarray:
-    """(2, 3) affine full-image px -> crop px for a square box (x0, y0, x1, y1) whose edges
-    map to the crop's edges (-0.5 and size - 0.5, pixel-centre convention)."""
-    x0, y0, x1, y1 = np.asarray(box, dtype=np.float64)
-    sx = size / (x1 - x0)
-    sy = size / (y1 - y0)
-    return np.array([[sx, 0.0, -x0 * sx - 0.5], [0.0, sy, -y0 * sy - 0.5]])
-
-
-def apply_affine(affine: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(2, 3) affine applied to points (..., 2)."""
-    uv = np.asarray(uv, dtype=np.float64)
-    return uv @ affine[:, :2].T + affine[:, 2]
 
 
 def crop_intrinsics(K: np.ndarray, affine: np.ndarray) -> np.ndarray:
