@@ -9,6 +9,7 @@ COMMANDS = {
     "demo": ("adapter.demo", "DetNet on a real stereo pair, per-view and fused joints"),
     "pretrain": ("adapter.pretrain", "single-view supervised pre-training of DetNet"),
     "adapt": ("adapter.adapt", "S2DHand: adapt a pre-trained DetNet to one camera pair, no labels"),
+    "experiments": ("adapter.experiments", "the paper's tables on the synthetic headsets, resumable"),
     "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
 }
 

@@ -47,8 +47,10 @@ def _common(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarray, np.
     return ia, ib
 
 
-def evaluate_pair(a: CameraPredictions, b: CameraPredictions) -> dict:
-    """Mono-M, Dual-M (R from the predictions), and the R error of one camera pair."""
+def evaluate_pair(a: CameraPredictions, b: CameraPredictions, r_learned: np.ndarray | None = None) -> dict:
+    """Mono-M, Dual-M (R from the predictions, the paper's convention), and the R error of
+    one camera pair; with `r_learned` (an adapted model's R) also Dual-M and the R error
+    with that rotation."""
     ia, ib = _common(a, b)
     if len(ia) == 0:
         raise ValueError("the two cameras share no frame")
@@ -61,7 +63,10 @@ def evaluate_pair(a: CameraPredictions, b: CameraPredictions) -> dict:
             "dual_m_true_r": dual_m(pa, pb, ga, gb, r_true),
             "r_error_deg": float(rotation_angle(r_est, r_true)),
             "r_true_angle_deg": float(rotation_angle(r_true)),
-            "r_est": r_est.tolist()}
+            "r_est": r_est.tolist(),
+            **({} if r_learned is None else {
+                "dual_m_learned_r": dual_m(pa, pb, ga, gb, r_learned),
+                "r_learned_error_deg": float(rotation_angle(r_learned, r_true))})}
 
 
 def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
@@ -96,13 +101,13 @@ def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
 
 @torch.no_grad()
 def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
-                  batch_size: int = 64) -> dict[str, CameraPredictions]:
+                  batch_size: int = 64, cameras: list[str] | None = None) -> dict[str, CameraPredictions]:
     """Predict every crop of a split once, grouped by camera. Left hands are mirrored into
     the network by the loader; predictions and labels are mirrored back to the true camera
     frame here, so pairs can be related by the rig's rotation."""
     from adapter.data.datasets import SingleViewDataset
 
-    ds = SingleViewDataset(root, split, mirror_left=True)
+    ds = SingleViewDataset(root, split, mirror_left=True, cameras=cameras)
     model.eval()
     rows: dict[str, list] = {}
     for start in tqdm(range(0, len(ds), batch_size), desc=f"predict {Path(root).name}/{split}", leave=False):

@@ -102,3 +102,18 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     for (key, ta), tb in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(ta, tb), key
     assert torch.equal(pa["rotation"], pb["rotation"])
+
+
+def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path, capsys):
+    from adapter.experiments import main as experiments_cli
+
+    args = ["table2", "--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"),
+            "--out", str(tmp_path / "table2"), "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
+    assert experiments_cli(args) == 0
+    cells = json.loads((tmp_path / "table2.json").read_text())
+    assert len(cells) == 1 and cells[0]["pair"] == "top_left-bottom_right"
+    assert cells[0]["s2dhand"]["frames"] == 10 and "dual_m_learned_r" in cells[0]["s2dhand"]
+    assert "| cross | h1 | top_left-bottom_right |" in (tmp_path / "table2.md").read_text()
+    capsys.readouterr()
+    assert experiments_cli(args) == 0
+    assert "done, skipped" in capsys.readouterr().out
