@@ -9,6 +9,9 @@ R from S2DHand's initialisation step (per-frame Kabsch of the two views' wrist-a
 predictions, chordal mean on SO(3); no labels), the angle between that R and the rig's true
 relative rotation, PCK/AUC (20-50 mm), per-joint errors and errors of visible vs occluded
 joints. All errors root-relative, mm, after the reference scale alignment (handpose.metrics).
+Beside the paper's R it reports handpose.rotation.estimate_rotation's (the predicted 2D
+joints mapped back to the full image with each crop's transform, plus the intrinsics), the
+route a device that knows its intrinsics would take.
 The true R comes from the ground truth itself (Kabsch of all frames' labels, exact for a
 rigid rig), so evaluation needs nothing but the split's annotations.
 """
@@ -25,21 +28,25 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from handpose.crop import INPUT_SIZE, crop_to_full, heatmap_to_crop
 from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
 from handpose.metrics import AUC_RANGE_MM, dual_m, joint_errors, mono_m, pck, pck_auc
-from handpose.skeleton import JOINT_NAMES, mirror_joints
+from handpose.skeleton import JOINT_NAMES, mirror_joints, mirror_uv
 
 
 @dataclass(frozen=True)
 class CameraPredictions:
     """One camera over F frames of a split: frames (F,) ids; pred (F, 21, 3) root-relative in
-    the camera frame (any scale); conf (F, 21); gt (F, 21, 3) mm; visible (F, 21) bool."""
+    the camera frame (any scale); conf (F, 21); gt (F, 21, 3) mm; visible (F, 21) bool;
+    optionally the predicted 2D joints uv (F, 21, 2) in full-image px and intrinsics K (3, 3)."""
 
     frames: np.ndarray
     pred: np.ndarray
     conf: np.ndarray
     gt: np.ndarray
     visible: np.ndarray
+    uv: np.ndarray | None = None
+    K: np.ndarray | None = None
 
 
 def _common(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarray, np.ndarray]:
@@ -66,7 +73,23 @@ def evaluate_pair(a: CameraPredictions, b: CameraPredictions, r_learned: np.ndar
             "r_est": r_est.tolist(),
             **({} if r_learned is None else {
                 "dual_m_learned_r": dual_m(pa, pb, ga, gb, r_learned),
-                "r_learned_error_deg": float(rotation_angle(r_learned, r_true))})}
+                "r_learned_error_deg": float(rotation_angle(r_learned, r_true))}),
+            **_estimated_rotation(a, b, ia, ib, r_true)}
+
+
+def _estimated_rotation(a: CameraPredictions, b: CameraPredictions, ia: np.ndarray, ib: np.ndarray,
+                        r_true: np.ndarray) -> dict:
+    """handpose.rotation.estimate_rotation on the predictions: the robust 3D route, and the
+    2D + 3D route where the predicted 2D joints and the intrinsics are known."""
+    from handpose.rotation import estimate_rotation
+
+    two_d = a.uv is not None and b.uv is not None and a.K is not None and b.K is not None
+    r, report = estimate_rotation(a.pred[ia], b.pred[ib], a.conf[ia], b.conf[ib],
+                                  a.uv[ia] if two_d else None, b.uv[ib] if two_d else None,
+                                  a.K if two_d else None, b.K if two_d else None)
+    return {"r_estimate_method": report.method, "r_estimate_ok": bool(report.ok),
+            "r_estimate_error_deg": float(rotation_angle(r, r_true)),
+            "dual_m_estimated_r": dual_m(a.pred[ia], b.pred[ib], a.gt[ia], b.gt[ib], r)}
 
 
 def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
@@ -89,9 +112,9 @@ def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
     thresholds = np.linspace(*AUC_RANGE_MM, 31)
     return {
         "cameras": per_camera, "pairs": pairs,
-        "mean": {"mono_m": float(np.mean([p["mono_m"] for p in pairs.values()])),
-                 "dual_m": float(np.mean([p["dual_m"] for p in pairs.values()])),
-                 "r_error_deg": float(np.mean([p["r_error_deg"] for p in pairs.values()]))},
+        "mean": {k: float(np.mean([p[k] for p in pairs.values()]))
+                 for k in ("mono_m", "dual_m", "dual_m_true_r", "dual_m_estimated_r", "r_error_deg",
+                           "r_estimate_error_deg")},
         "per_joint_mm": {n: float(e) for n, e in zip(JOINT_NAMES, err.mean(0))},
         "visible_mm": float(err[vis].mean()) if vis.any() else None,
         "occluded_mm": float(err[~vis].mean()) if (~vis).any() else None,
@@ -115,15 +138,20 @@ def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
         x = torch.stack([torch.as_tensor(it["image"]) for it in items])
         out = model(x)
         joints = wrist_align(out.joints.double().numpy())
-        for it, j, c in zip(items, joints, out.confidence.double().numpy()):
+        uv_crop = heatmap_to_crop(out.peaks.double().numpy())
+        for k, (it, j, c, uv) in enumerate(zip(items, joints, out.confidence.double().numpy(), uv_crop)):
+            row = int(ds.rows[start + k])
             gt = np.asarray(it["joints"], dtype=np.float64)
             if it.get("mirrored", False):
-                j, gt = mirror_joints(j), mirror_joints(gt)
-            rows.setdefault(str(it["camera"]), []).append((int(it["frame"]), j, c, gt, np.asarray(it["visible"])))
+                j, gt, uv = mirror_joints(j), mirror_joints(gt), mirror_uv(uv, INPUT_SIZE)
+            uv_full = crop_to_full(uv, ds.ann["crop_affine"][row].astype(np.float64))
+            rows.setdefault(str(it["camera"]), []).append(
+                (int(it["frame"]), j, c, gt, np.asarray(it["visible"]), uv_full, ds.ann["K"][row]))
     cams = {}
     for cam, r in rows.items():
         r.sort(key=lambda t: t[0])
-        cams[cam] = CameraPredictions(*(np.stack([t[k] for t in r]) for k in range(5)))
+        cams[cam] = CameraPredictions(*(np.stack([t[k] for t in r]) for k in range(6)),
+                                      K=np.asarray(r[0][6], dtype=np.float64))
     return cams
 
 
@@ -131,13 +159,15 @@ def markdown_table(reports: dict[str, dict], title: str) -> str:
     """Pairs x headsets, Mono-M / Dual-M / R error, like the paper's Table 2."""
     names = list(reports)
     pairs = sorted({p for r in reports.values() for p in r["pairs"]})
-    head = "| pair | " + " | ".join(f"{n} Mono-M | {n} Dual-M | {n} R err (°)" for n in names) + " |"
-    lines = [f"### {title}", "", head, "|" + " --- |" * (1 + 3 * len(names))]
+    head = "| pair | " + " | ".join(f"{n} Mono-M | {n} Dual-M | {n} R err (°) | {n} R err 2D+3D (°)"
+                                   for n in names) + " |"
+    lines = [f"### {title}", "", head, "|" + " --- |" * (1 + 4 * len(names))]
     for p in pairs + ["mean"]:
         cells = []
         for n in names:
             r = reports[n]["mean"] if p == "mean" else reports[n]["pairs"].get(p)
-            cells += ["-"] * 3 if r is None else [f"{r['mono_m']:.1f}", f"{r['dual_m']:.1f}", f"{r['r_error_deg']:.1f}"]
+            cells += ["-"] * 4 if r is None else [f"{r['mono_m']:.1f}", f"{r['dual_m']:.1f}", f"{r['r_error_deg']:.1f}",
+                                                  f"{r['r_estimate_error_deg']:.1f}"]
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

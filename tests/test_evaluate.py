@@ -36,6 +36,8 @@ def test_planted_predictions_give_hand_computed_figures(rng):
     assert ab["dual_m"] == pytest.approx(0.0, abs=1e-9)
     assert ab["r_error_deg"] == pytest.approx(0.0, abs=1e-6)
     assert ab["r_true_angle_deg"] == pytest.approx(70.0)
+    assert ab["r_estimate_method"] == "3d_robust"  # no 2D joints planted: the 3D route
+    assert ab["r_estimate_error_deg"] == pytest.approx(0.0, abs=1e-6)
     ac = report["pairs"]["a-c"]
     assert ac["mono_m"] == pytest.approx(0.5)
     assert ac["dual_m_true_r"] == pytest.approx(0.5)  # averaged: 10.5 mm on one joint, both views
