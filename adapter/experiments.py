@@ -5,7 +5,8 @@
 
 Every cell (setting, headset, camera pair) is one S2DHand adaptation of the pre-trained
 model to that pair's `adapt` split, then an evaluation on the pair's `test` split. A cell's
-result is written to <out>/cells/<setting>_<headset>_<pair>.json when it is done, and a
+result is written to <out>/cells/<setting>_<headset>_<pair>.json when it is done (its
+adaptation state and model under --work, runs/experiments/ by default), and a
 finished cell is skipped on the next run, so an interrupted run (a session ends every process
 after 3 hours) continues where it stopped; an interrupted adaptation resumes from its own
 state. After every cell the tables (<out>.md, <out>.json) are rebuilt from the cells.
@@ -86,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pretrained", nargs="+", required=True, help="setting=checkpoint, e.g. cross=models/...")
     p.add_argument("--data", nargs="+", required=True, help="headset dataset roots")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--work", type=Path, default=Path("runs/experiments"),
+                   help="where each cell's adaptation state and model go (not committed)")
     p.add_argument("--epochs", type=int, default=1)
     p.add_argument("--limit", type=int, default=0, help="adapt on the first N pairs only")
     p.add_argument("--n-init", type=int, default=1000)
@@ -105,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{i + 1}/{len(todo)}] {name}: done, skipped")
             continue
         print(f"[{i + 1}/{len(todo)}] {name}: adapting", flush=True)
-        cell = run_cell(path, setting, ck, root, cams, base, a.out / "runs" / name)
+        cell = run_cell(path, setting, ck, root, cams, base, a.work / a.out.name / name)
         print(f"[{i + 1}/{len(todo)}] {name}: Mono-M {cell['baseline']['mono_m']:.1f} -> "
               f"{cell['s2dhand']['mono_m']:.1f}, Dual-M {cell['baseline']['dual_m']:.1f} -> "
               f"{cell['s2dhand']['dual_m']:.1f} mm ({cell['cell_seconds'] / 60:.1f} min)", flush=True)

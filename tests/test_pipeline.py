@@ -108,7 +108,7 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     from adapter.experiments import main as experiments_cli
 
     args = ["table2", "--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"),
-            "--out", str(tmp_path / "table2"), "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
+            "--out", str(tmp_path / "table2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
     assert experiments_cli(args) == 0
     cells = json.loads((tmp_path / "table2.json").read_text())
     assert len(cells) == 1 and cells[0]["pair"] == "top_left-bottom_right"
