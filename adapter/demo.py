@@ -18,19 +18,27 @@ import numpy as np
 from adapter.paths import DEFAULT_CHECKPOINT, shared_dir
 from handpose.crop import crop_image, square_box
 from handpose.geometry import fuse, kabsch, rotation_angle
+from handpose.metrics import joint_errors
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM, JOINT_NAMES
 
 
-def stb_boxes(stb: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes of frame 0's hand in the left and right STB images, from its labels."""
+def stb_frame0(stb: Path) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """Boxes of frame 0's hand in the left and right STB images, and its 21 joints (mm, this
+    project's order, true left hand; the same in both cameras up to a shift, as the pair is
+    rectified), both from STB's labels."""
     from scipy.io import loadmat
 
-    joints = loadmat(stb / "B1Counting_BB.mat")["handPara"][:, :, 0].T  # (21, 3) mm, left cam
+    from adapter.data.hand_model import stb_to_project
+    from handpose.skeleton import mirror_joints
+
+    para = loadmat(stb / "B1Counting_BB.mat")["handPara"][:, :, :1]  # (3, 21, 1) mm, left cam
+    joints = para[:, :, 0].T
     cam = json.loads((stb / "camera_params.json").read_text())["BB2Stereo"]
     u = cam["fx"] * joints[:, 0] / joints[:, 2] + cam["tx"]
     v = cam["fy"] * joints[:, 1] / joints[:, 2] + cam["ty"]
     u_right = u - cam["fx"] * cam["baseline"] / joints[:, 2]
-    return square_box(np.stack([u, v], -1)), square_box(np.stack([u_right, v], -1))
+    boxes = square_box(np.stack([u, v], -1)), square_box(np.stack([u_right, v], -1))
+    return boxes, mirror_joints(stb_to_project(para)[0])  # stb_to_project mirrors to a right hand
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: cannot read {stb / name}", file=sys.stderr)
             return 2
         images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
-    boxes = stb_boxes(stb)
+    boxes, truth = stb_frame0(stb)
     crops = np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)])
 
     bone_mm = DEFAULT_REFERENCE_BONE_MM
@@ -78,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<12}" + "".join(f"{c:>27}" for c in row)
               + f"  {pred.confidence[0, j]:.2f}/{pred.confidence[1, j]:.2f}")
     angle = float(rotation_angle(kabsch(pred.joints[0], pred.joints[1]), r))
+    # STB's labels, used here only to score the output (wrist-relative, scale-aligned).
+    err = [float(joint_errors(j, truth).mean()) for j in (pred.joints[0], pred.joints[1], fused1)]
+    print(f"error vs STB labels: left {err[0]:.1f} mm, right {err[1]:.1f} mm, fused {err[2]:.1f} mm")
     print(f"summary: 2 views, mean confidence {pred.confidence.mean():.2f}, "
           f"views disagree by {angle:.1f}° of rotation (0° for a perfect estimator)")
     return 0

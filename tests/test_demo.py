@@ -6,3 +6,4 @@ def test_demo_runs_on_the_real_stereo_pair(capsys, tmp_path):
     out = capsys.readouterr().out
     assert "NO CHECKPOINT" in out
     assert "middle_mcp" in out and "summary: 2 views" in out
+    assert "error vs STB labels: left" in out
