@@ -28,9 +28,9 @@ import math
 import numpy as np
 import torch
 
-from handpose.geometry import bone_length, fuse, kabsch, matrix_to_quaternion, mean_rotation
+from handpose.geometry import bone_length, fuse, kabsch, matrix_to_quaternion, mean_rotation, wrist_align
 from handpose.rotation import robust_mean_rotation
-from handpose.skeleton import REFERENCE_BONE, ROOT
+from handpose.skeleton import REFERENCE_BONE
 
 __all__ = [
     "initial_rotation", "batch_rotation", "update_rotation",
@@ -59,10 +59,6 @@ def _out(x: np.ndarray, like: torch.Tensor | np.ndarray) -> torch.Tensor:
     return torch.as_tensor(x, dtype=_dtype(like), device=like.device if torch.is_tensor(like) else None)
 
 
-def _root_relative(j: np.ndarray) -> np.ndarray:
-    return j - j[..., ROOT:ROOT + 1, :]
-
-
 def _rotations_like(r: torch.Tensor | np.ndarray) -> np.ndarray:
     """R (3, 3) or (B, 3, 3) as float64 numpy, projected onto SO(3) (a float32 R drifts)."""
     r = _np(r)
@@ -85,8 +81,8 @@ def batch_rotation(j1: torch.Tensor, j2: torch.Tensor, weights: torch.Tensor | N
     error is a common offset of all joints, which centring removes; the reference does not).
     Returns (3, 3), det +1, dtype/device of j1.
     """
-    a = _root_relative(_np(j1))
-    b = _root_relative(_np(j2))
+    a = wrist_align(_np(j1))
+    b = wrist_align(_np(j2))
     w_joint, w_pair = None, None
     if weights is not None:
         w = np.clip(np.nan_to_num(_np(weights)), 0.0, None)
@@ -166,8 +162,8 @@ def relative_scale(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, method: 
     positive (contradictory views) the ratio of RMS joint radii is used, where a view is
     all-zero (or a bone has zero length) s = 1. (B, 21, 3), R (3, 3) or (B, 3, 3) -> (B,).
     """
-    a = _root_relative(_np(j1))
-    b = _root_relative(_np(j2)) @ _rotations_like(r)
+    a = wrist_align(_np(j1))
+    b = wrist_align(_np(j2)) @ _rotations_like(r)
     if method == "lsq":
         num = (a * b).sum((-2, -1))
         den = (b * b).sum((-2, -1))
@@ -199,8 +195,8 @@ def attention_merge(j1: torch.Tensor, j2: torch.Tensor, conf1: torch.Tensor, con
     """
     w1, w2 = attention_weights(conf1, conf2, beta)
     s = _np(relative_scale(j1, j2, r, scale))[:, None, None]
-    a = _root_relative(_np(j1))
-    b = _root_relative(_np(j2))
+    a = wrist_align(_np(j1))
+    b = wrist_align(_np(j2))
     y1, y2 = fuse(a, s * b, _rotations_like(r), _np(w1), _np(w2))
     return _out(y1, j1), _out(y2 / s, j1)
 
@@ -315,8 +311,8 @@ def rgr_objective(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, center: b
     view 2 (x2 = R @ x1, rows J2 ≈ J1 @ R.T). Computed exactly as `rotation_refine` sees it.
     j1, j2: (B, 21, 3) any unit; R (3, 3) or (B, 3, 3). Returns (B,) float64, in [0, 2√2]."""
     with torch.no_grad():
-        a = torch.as_tensor(_root_relative(_np(j1)))
-        b = torch.as_tensor(_root_relative(_np(j2)))
+        a = torch.as_tensor(wrist_align(_np(j1)))
+        b = torch.as_tensor(wrist_align(_np(j2)))
         f = _frobenius_sq(_rot_quaternion(a, b, center=center), _target_quaternion(r, len(a)))
     return f.clamp(min=0.0).sqrt()
 
@@ -362,8 +358,8 @@ def rotation_refine(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, iters: 
     No step is longer than a quarter of the RMS joint radius.
     Returns (y1, y2), (B, 21, 3), dtype/device of j1.
     """
-    a = _root_relative(_np(j1))
-    b = _root_relative(_np(j2))
+    a = wrist_align(_np(j1))
+    b = wrist_align(_np(j2))
     batch = len(a)
     ftol = 64.0 * torch.finfo(_dtype(j1)).eps ** 2  # "consistent" to the input's precision
     radius = np.sqrt((np.stack([a, b], 1) ** 2).sum(-1).mean(-1))  # (B, 2) RMS joint radius
@@ -497,4 +493,4 @@ def pseudo_labels(j1: torch.Tensor, j2: torch.Tensor, conf1: torch.Tensor, conf2
         return abm1, abm2
     if use_rgr:
         return rgr1, rgr2
-    return (_out(_root_relative(_np(j1)), j1), _out(_root_relative(_np(j2)), j1))
+    return (_out(wrist_align(_np(j1)), j1), _out(wrist_align(_np(j2)), j1))
