@@ -10,6 +10,7 @@ COMMANDS = {
     "pretrain": ("adapter.pretrain", "single-view supervised pre-training of DetNet"),
     "adapt": ("adapter.adapt", "S2DHand: adapt a pre-trained DetNet to one camera pair, no labels"),
     "experiments": ("adapter.experiments", "the paper's tables on the synthetic headsets, resumable"),
+    "study": ("adapter.study", "Fig. 6 / Fig. 7: initial R against N, pseudo-label error with and without RGR"),
     "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
 }
 

@@ -2,22 +2,29 @@
 
     python -m adapter experiments table2 --pretrained cross=models/pretrained/detnet_light.pt \
         --data data/h1 data/h2 --epochs 1 --out docs/results/table2
+    python -m adapter experiments table3 ...   # none / ABM only / RGR only / both
+    python -m adapter experiments table5 ...   # alpha in {0.3, 0.5, 0.7, 0.9}, beta in {1, e, inf}
 
-Every cell (setting, headset, camera pair) is one S2DHand adaptation of the pre-trained
-model to that pair's `adapt` split, then an evaluation on the pair's `test` split. A cell's
-result is written to <out>/cells/<setting>_<headset>_<pair>.json when it is done (its
+Every cell (setting, headset, camera pair, variant) is one S2DHand adaptation of the
+pre-trained model to that pair's `adapt` split, then an evaluation on the pair's `test`
+split. A cell's result is written to <out>/cells/<setting>_<headset>_<pair>[_<variant>].json
+when it is done (its
 adaptation state and model under --work, runs/experiments/ by default), and a
 finished cell is skipped on the next run, so an interrupted run (a session ends every process
 after 3 hours) continues where it stopped; an interrupted adaptation resumes from its own
 state. After every cell the tables (<out>.md, <out>.json) are rebuilt from the cells.
+A cell whose exact configuration was already run for another table (--reuse <dir>/cells)
+is copied from there instead of being run again (Table 2's cells are Table 3's "both" and
+Table 5's alpha 0.7 / beta inf).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,25 +34,52 @@ from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split
 
 
+# Each table's variants: overrides of the adaptation config (the paper's defaults otherwise).
+VARIANTS: dict[str, dict[str, dict]] = {
+    "table2": {"": {}},
+    "table3": {"none": {"use_abm": False, "use_rgr": False}, "abm": {"use_rgr": False},
+               "rgr": {"use_abm": False}, "both": {}},
+    "table5": {"alpha0.3": {"alpha": 0.3}, "alpha0.5": {"alpha": 0.5}, "alpha0.7": {}, "alpha0.9": {"alpha": 0.9},
+               "beta1": {"beta": 1.0}, "betae": {"beta": math.e}, "betainf": {}},
+}
+LABELS = {"none": "none", "abm": "ABM only", "rgr": "RGR only", "both": "ABM + RGR", "alpha0.3": "α 0.3",
+          "alpha0.5": "α 0.5", "alpha0.7": "α 0.7", "alpha0.9": "α 0.9", "beta1": "β 1", "betae": "β e",
+          "betainf": "β ∞"}
+
+
 def pair_name(a: str, b: str) -> str:
     return f"{a}-{b}"
 
 
-def run_cell(path: Path, setting: str, checkpoint: str, root: str, cams: tuple[str, str],
-             base: AdaptConfig, work: Path) -> dict:
-    """Baseline and adapted figures of one (setting, headset, pair) cell."""
+def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict) -> bool:
+    """Whether a finished cell is the very adaptation asked for (its output folder aside)."""
+    strip = lambda c: {k: v for k, v in c.items() if k != "out"}  # noqa: E731
+    return (cell["setting"], cell["headset"], cell["pair"]) == (setting, headset, pair) and \
+        strip(cell["config"]) == strip(config)
+
+
+def find_reusable(dirs: list[Path], setting: str, headset: str, pair: str, config: dict) -> Path | None:
+    for d in dirs:
+        for f in sorted(d.glob("*.json")):
+            if _same_run(json.loads(f.read_text()), setting, headset, pair, config):
+                return f
+    return None
+
+
+def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> dict:
+    """Baseline and adapted figures of one (setting, headset, pair, variant) cell."""
     t0 = time.perf_counter()
+    checkpoint, root, cams = cfg.checkpoint, cfg.data, cfg.cams
     model, _ = load_checkpoint(checkpoint)
     preds = predict_split(model, root, "test", cameras=list(cams))
     before = evaluate_pair(preds[cams[0]], preds[cams[1]])
-    cfg = replace(base, checkpoint=checkpoint, data=root, cams=cams, out=str(work))
     summary = adapt(cfg, resume=True)
     if not summary["finished"]:
         raise KeyboardInterrupt("adaptation interrupted")
     adapted, payload = load_checkpoint(summary["checkpoint"])
     preds = predict_split(adapted, root, "test", cameras=list(cams))
     after = evaluate_pair(preds[cams[0]], preds[cams[1]], r_learned=payload["rotation"].numpy())
-    cell = {"setting": setting, "headset": Path(root).name, "pair": pair_name(*cams),
+    cell = {"setting": setting, "headset": Path(root).name, "pair": pair_name(*cams), "variant": variant,
             "baseline": before, "s2dhand": after, "adapt_seconds": summary["adapt_seconds"],
             "cell_seconds": time.perf_counter() - t0, "epochs": cfg.epochs, "pairs": summary["pairs"],
             "config": summary["config"]}
@@ -79,11 +113,47 @@ def table2(cells: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def variant_table(cells: list[dict], variants: list[str]) -> str:
+    """Pairs x variants: Mono-M / Dual-M after adaptation, the mean relative improvement of
+    each variant over the baseline, and how many pairs each variant improves in both."""
+    head = "| setting | headset | pair | baseline | " + " | ".join(LABELS[v] for v in variants) + " |"
+    lines = ["Mono-M / Dual-M in mm", "", head, "|" + " --- |" * (4 + len(variants))]
+    groups: dict[tuple, dict] = {}
+    for c in cells:
+        groups.setdefault((c["setting"], c["headset"], c["pair"]), {})[c["variant"]] = c
+    for key in sorted(groups):
+        g = groups[key]
+        b = next(iter(g.values()))["baseline"]
+        row = [f"{g[v]['s2dhand']['mono_m']:.1f} / {g[v]['s2dhand']['dual_m']:.1f}" if v in g else "-"
+               for v in variants]
+        lines.append(f"| {' | '.join(key)} | {b['mono_m']:.1f} / {b['dual_m']:.1f} | " + " | ".join(row) + " |")
+    for setting in sorted({k[0] for k in groups}):
+        gs = [g for k, g in groups.items() if k[0] == setting]
+        mono, dual, both = [], [], []
+        for v in variants:
+            done = [g[v] for g in gs if v in g]
+            mono.append(f"{np.mean([relative(c['baseline']['mono_m'], c['s2dhand']['mono_m']) for c in done]):+.1f}"
+                        if done else "-")
+            dual.append(f"{np.mean([relative(c['baseline']['dual_m'], c['s2dhand']['dual_m']) for c in done]):+.1f}"
+                        if done else "-")
+            better = sum(c["s2dhand"]["mono_m"] < c["baseline"]["mono_m"] and
+                         c["s2dhand"]["dual_m"] < c["baseline"]["dual_m"] for c in done)
+            both.append(f"{better}/{len(done)}")
+        lines.append(f"| {setting} | mean Δ% Mono-M | {len(gs)} pairs | | " + " | ".join(mono) + " |")
+        lines.append(f"| {setting} | mean Δ% Dual-M | | | " + " | ".join(dual) + " |")
+        lines.append(f"| {setting} | improved in both | | | " + " | ".join(both) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def render(table: str, cells: list[dict]) -> str:
+    return table2(cells) if table == "table2" else variant_table(cells, list(VARIANTS[table]))
+
+
 def main(argv: list[str] | None = None) -> int:
     from adapter.data.datasets import camera_pairs
 
     p = argparse.ArgumentParser(prog="python -m adapter experiments", description=__doc__.splitlines()[0])
-    p.add_argument("table", choices=["table2"])
+    p.add_argument("table", choices=list(VARIANTS))
     p.add_argument("--pretrained", nargs="+", required=True, help="setting=checkpoint, e.g. cross=models/...")
     p.add_argument("--data", nargs="+", required=True, help="headset dataset roots")
     p.add_argument("--out", type=Path, required=True)
@@ -94,31 +164,48 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n-init", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=AdaptConfig.batch_size)
     p.add_argument("--pairs", nargs="*", default=None, help="only these pairs, e.g. top_left-top_right")
+    p.add_argument("--variants", nargs="*", default=None, help="only these variants of the table")
+    p.add_argument("--reuse", nargs="*", type=Path, default=[], help="cell folders of other tables to copy from")
     a = p.parse_args(argv)
     settings = dict(s.split("=", 1) for s in a.pretrained)
     base = AdaptConfig(epochs=a.epochs, limit=a.limit, n_init=a.n_init, batch_size=a.batch_size)
+    variants = {k: v for k, v in VARIANTS[a.table].items() if a.variants is None or k in a.variants}
     cells_dir = a.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
-    todo = [(s, ck, root, cams) for s, ck in settings.items() for root in a.data for cams in camera_pairs(root)
-            if a.pairs is None or pair_name(*cams) in a.pairs]
-    for i, (setting, ck, root, cams) in enumerate(todo):
-        name = f"{setting}_{Path(root).name}_{pair_name(*cams)}"
-        path = cells_dir / f"{name}.json"
-        if path.exists():
-            print(f"[{i + 1}/{len(todo)}] {name}: done, skipped")
-            continue
-        print(f"[{i + 1}/{len(todo)}] {name}: adapting", flush=True)
-        cell = run_cell(path, setting, ck, root, cams, base, a.work / a.out.name / name)
-        print(f"[{i + 1}/{len(todo)}] {name}: Mono-M {cell['baseline']['mono_m']:.1f} -> "
-              f"{cell['s2dhand']['mono_m']:.1f}, Dual-M {cell['baseline']['dual_m']:.1f} -> "
-              f"{cell['s2dhand']['dual_m']:.1f} mm ({cell['cell_seconds'] / 60:.1f} min)", flush=True)
+    todo = [(s, ck, root, cams, v) for s, ck in settings.items() for root in a.data for cams in camera_pairs(root)
+            if a.pairs is None or pair_name(*cams) in a.pairs for v in variants]
+
+    def write_tables() -> list[dict]:
         cells = [json.loads(f.read_text()) for f in sorted(cells_dir.glob("*.json"))]
+        for c in cells:
+            c.setdefault("variant", "")
         a.out.with_suffix(".json").write_text(json.dumps(cells, indent=2) + "\n")
-        a.out.with_suffix(".md").write_text(table2(cells))
-    cells = [json.loads(f.read_text()) for f in sorted(cells_dir.glob("*.json"))]
-    if cells:
-        a.out.with_suffix(".md").write_text(table2(cells))
-        a.out.with_suffix(".json").write_text(json.dumps(cells, indent=2) + "\n")
-        print(table2(cells))
+        a.out.with_suffix(".md").write_text(render(a.table, cells))
+        return cells
+
+    for i, (setting, ck, root, cams, variant) in enumerate(todo):
+        name = f"{setting}_{Path(root).name}_{pair_name(*cams)}" + (f"_{variant}" if variant else "")
+        path = cells_dir / f"{name}.json"
+        tag = f"[{i + 1}/{len(todo)}] {name}"
+        if path.exists():
+            print(f"{tag}: done, skipped")
+            continue
+        cfg = replace(base, checkpoint=ck, data=root, cams=cams, out=str(a.work / a.out.name / name),
+                      **variants[variant])
+        config = json.loads(json.dumps(asdict(cfg), default=str))
+        found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config)
+        if found is not None:
+            cell = {**json.loads(found.read_text()), "variant": variant, "reused_from": str(found)}
+            path.write_text(json.dumps(cell, indent=2) + "\n")
+            print(f"{tag}: same run as {found}, copied")
+        else:
+            print(f"{tag}: adapting", flush=True)
+            cell = run_cell(path, setting, cfg, variant)
+            print(f"{tag}: Mono-M {cell['baseline']['mono_m']:.1f} -> {cell['s2dhand']['mono_m']:.1f}, "
+                  f"Dual-M {cell['baseline']['dual_m']:.1f} -> {cell['s2dhand']['dual_m']:.1f} mm "
+                  f"({cell['cell_seconds'] / 60:.1f} min)", flush=True)
+        write_tables()
+    cells = write_tables()
+    print(render(a.table, cells))
     print(f"summary: {len(cells)} of {len(todo)} cells done; tables in {a.out.with_suffix('.md')}")
     return 0
