@@ -60,6 +60,7 @@ class AdaptConfig:
     use_abm: bool = True
     use_rgr: bool = True
     rgr_iters: int = 20
+    scale: str = "rms"  # view 2 -> view 1 scale before merging: rms | lsq | bone (s2dhand.relative_scale)
     bf16: bool = True
     seed: int = 0
     stop_after: int = 0  # end this invocation after N steps, resumable (0: never)
@@ -196,7 +197,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 # 2. pseudo-labels (ABM + RGR) with the current R
                 y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
                                                use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
-                                               iters=cfg.rgr_iters)
+                                               iters=cfg.rgr_iters, scale=cfg.scale)
                 targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([h1, h2]))
                 # 3. student step on both views
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
@@ -280,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-abm", dest="use_abm", action="store_false")
     p.add_argument("--no-rgr", dest="use_rgr", action="store_false")
     p.add_argument("--rgr-iters", type=int, default=d.rgr_iters)
+    p.add_argument("--scale", choices=["rms", "lsq", "bone"], default=d.scale,
+                   help="how view 2 is brought to view 1's scale before merging")
     p.add_argument("--no-bf16", dest="bf16", action="store_false")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--stop-after", type=int, default=0)
@@ -288,6 +291,6 @@ def main(argv: list[str] | None = None) -> int:
     cfg = AdaptConfig(checkpoint=a.checkpoint, data=a.data, split=a.split, cams=tuple(a.cams), out=a.out,
                       epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, n_init=a.n_init, limit=a.limit,
                       alpha=a.alpha, beta=a.beta, use_abm=a.use_abm, use_rgr=a.use_rgr,
-                      rgr_iters=a.rgr_iters, bf16=a.bf16, seed=a.seed, stop_after=a.stop_after)
+                      rgr_iters=a.rgr_iters, scale=a.scale, bf16=a.bf16, seed=a.seed, stop_after=a.stop_after)
     print("config:", json.dumps(asdict(cfg), default=str))
     return 0 if adapt(cfg, resume=a.resume)["finished"] else 130

@@ -49,7 +49,8 @@ class CameraPredictions:
     K: np.ndarray | None = None
 
 
-def _common(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarray, np.ndarray]:
+def common_frames(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (ia, ib) of the frames both cameras saw, in frame order."""
     _, ia, ib = np.intersect1d(a.frames, b.frames, return_indices=True)
     return ia, ib
 
@@ -58,7 +59,7 @@ def evaluate_pair(a: CameraPredictions, b: CameraPredictions, r_learned: np.ndar
     """Mono-M, Dual-M (R from the predictions, the paper's convention), and the R error of
     one camera pair; with `r_learned` (an adapted model's R) also Dual-M and the R error
     with that rotation."""
-    ia, ib = _common(a, b)
+    ia, ib = common_frames(a, b)
     if len(ia) == 0:
         raise ValueError("the two cameras share no frame")
     pa, pb, ga, gb = a.pred[ia], b.pred[ib], a.gt[ia], b.gt[ib]

@@ -4,6 +4,7 @@
         --data data/h1 data/h2 --epochs 1 --out docs/results/table2
     python -m adapter experiments table3 ...   # none / ABM only / RGR only / both
     python -m adapter experiments table5 ...   # alpha in {0.3, 0.5, 0.7, 0.9}, beta in {1, e, inf}
+    python -m adapter experiments fig6 ...     # N in {10, 100, 1000} pairs for the initial R
 
 Every cell (setting, headset, camera pair, variant) is one S2DHand adaptation of the
 pre-trained model to that pair's `adapt` split, then an evaluation on the pair's `test`
@@ -41,10 +42,11 @@ VARIANTS: dict[str, dict[str, dict]] = {
                "rgr": {"use_abm": False}, "both": {}},
     "table5": {"alpha0.3": {"alpha": 0.3}, "alpha0.5": {"alpha": 0.5}, "alpha0.7": {}, "alpha0.9": {"alpha": 0.9},
                "beta1": {"beta": 1.0}, "betae": {"beta": math.e}, "betainf": {}},
+    "fig6": {"n10": {"n_init": 10}, "n100": {"n_init": 100}, "n1000": {}},
 }
 LABELS = {"none": "none", "abm": "ABM only", "rgr": "RGR only", "both": "ABM + RGR", "alpha0.3": "α 0.3",
           "alpha0.5": "α 0.5", "alpha0.7": "α 0.7", "alpha0.9": "α 0.9", "beta1": "β 1", "betae": "β e",
-          "betainf": "β ∞"}
+          "betainf": "β ∞", "n10": "N 10", "n100": "N 100", "n1000": "N 1000"}
 
 
 def pair_name(a: str, b: str) -> str:

@@ -150,36 +150,43 @@ def attention_weights(conf1: torch.Tensor, conf2: torch.Tensor, beta: float = ma
     return w[0], w[1]
 
 
-def relative_scale(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, method: str = "lsq"
+def relative_scale(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, method: str = "rms"
                    ) -> torch.Tensor:
-    """Per-pair factor s with s * (J2 mapped into view 1) ≈ J1; R maps view 1 to view 2
+    """Per-pair factor s with s * (J2 mapped into view 1) ≈ J1 in size; R maps view 1 to view 2
     (x2 = R @ x1, rows J2 ≈ J1 @ R.T, so J2 mapped into view 1 is J2 @ R).
 
-    method "lsq" (default): least squares over all joints, s = <J1, J2 R> / <J2 R, J2 R>.
-    The reference uses "bone", the ratio of one bone (0 -> 9) of the two predictions; one
-    noisy bone makes a noisy scale (about 3.5 mm of pseudo-label error on the bench's
-    simulation), all 21 joints average it out. Guards: where the least-squares fit is not
-    positive (contradictory views) the ratio of RMS joint radii is used, where a view is
-    all-zero (or a bone has zero length) s = 1. (B, 21, 3), R (3, 3) or (B, 3, 3) -> (B,).
+    method "rms" (default): the ratio of the two skeletons' RMS joint radii about the wrist,
+    s = ||J1|| / ||J2||, all 21 joints and independent of R (a rotation keeps lengths).
+    "lsq": least squares over all joints, s = <J1, J2 R> / <J2 R, J2 R>; it is exact for
+    well-oriented views, but it is the RMS ratio times the cosine of the views' disagreement,
+    so where the teacher's two skeletons point apart (or R is off) it shrinks view 2 and the
+    merged label mixes two sizes: on the pre-trained teacher's headset predictions it made
+    the ABM labels 76.5 mm against 65.7 mm with "rms" (teacher 68.2; docs/results/study_*).
+    "bone": the reference's ratio of one bone (0 -> 9), noisy (one bone's error becomes the
+    whole skeleton's scale error; 66.5 mm there, about 2 mm worse on the bench's simulation).
+    Guards: "lsq" falls back to the RMS ratio where the fit is not positive (contradictory
+    views); any view that is all-zero (or a zero-length bone) gives s = 1.
+    (B, 21, 3), R (3, 3) or (B, 3, 3) -> (B,).
     """
     a = wrist_align(_np(j1))
     b = wrist_align(_np(j2)) @ _rotations_like(r)
-    if method == "lsq":
+    na2, nb2 = (a * a).sum((-2, -1)), (b * b).sum((-2, -1))
+    ratio = np.where((nb2 > _EPS) & (na2 > _EPS), np.sqrt(na2 / np.maximum(nb2, _EPS)), 1.0)
+    if method == "rms":
+        s = ratio
+    elif method == "lsq":
         num = (a * b).sum((-2, -1))
-        den = (b * b).sum((-2, -1))
-        na = np.sqrt((a * a).sum((-2, -1)))
-        ratio = np.where((den > _EPS) & (na > _EPS), na / np.sqrt(np.maximum(den, _EPS)), 1.0)
-        s = np.where((den > _EPS) & (num > _EPS * np.maximum(den, 1.0)), num / np.maximum(den, _EPS), ratio)
+        s = np.where((nb2 > _EPS) & (num > _EPS * np.maximum(nb2, 1.0)), num / np.maximum(nb2, _EPS), ratio)
     elif method == "bone":
         la, lb = bone_length(a, REFERENCE_BONE), bone_length(b, REFERENCE_BONE)
         s = np.where((la > _EPS) & (lb > _EPS), la / np.maximum(lb, _EPS), 1.0)
     else:
-        raise ValueError(f"method must be 'lsq' or 'bone', got {method!r}")
+        raise ValueError(f"method must be 'rms', 'lsq' or 'bone', got {method!r}")
     return _out(s, j1)
 
 
 def attention_merge(j1: torch.Tensor, j2: torch.Tensor, conf1: torch.Tensor, conf2: torch.Tensor,
-                    r: torch.Tensor, beta: float = math.inf, scale: str = "lsq"
+                    r: torch.Tensor, beta: float = math.inf, scale: str = "rms"
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Attention-based merging (paper eq. 6): y1 = w1 ⊙ J1 + w2 ⊙ (J2 mapped into view 1),
     y2 = w1 ⊙ (J1 mapped into view 2) + w2 ⊙ J2. R maps view 1 to view 2 (x2 = R @ x1,
@@ -187,8 +194,9 @@ def attention_merge(j1: torch.Tensor, j2: torch.Tensor, conf1: torch.Tensor, con
 
     j1, j2: (B, 21, 3) teacher predictions, root-relative, any unit; conf1, conf2: (B, 21)
     heatmap maxima; beta as in `attention_weights`; R (3, 3) or (B, 3, 3). Before merging,
-    view 2 is brought to view 1's scale by `relative_scale` (`scale`: "lsq", least squares
-    over all joints, the default; "bone", the reference's 0 -> 9 bone ratio) and y2 is scaled
+    view 2 is brought to view 1's scale by `relative_scale` (`scale`: "rms", the ratio of RMS
+    joint radii, the default; "lsq", least squares; "bone", the reference's 0 -> 9 bone
+    ratio) and y2 is scaled
     back, so each label keeps its own view's scale. The merge itself is the project's one
     fusion, `handpose.geometry.fuse`. Exactly consistent views (J2 = s J1 R^T, any s > 0)
     come back unchanged. Returns (y1, y2), (B, 21, 3), dtype/device of j1.
@@ -470,7 +478,7 @@ def rotation_refine(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, iters: 
 def pseudo_labels(j1: torch.Tensor, j2: torch.Tensor, conf1: torch.Tensor, conf2: torch.Tensor,
                   r: torch.Tensor, alpha: float = 0.7, beta: float = math.inf,
                   use_abm: bool = True, use_rgr: bool = True, iters: int = 20,
-                  scale: str = "lsq", lam: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                  scale: str = "rms", lam: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (paper eq. 8): y = alpha * y_abm + (1 - alpha) * y_rgr, per view.
 
     j1, j2: (B, 21, 3) teacher predictions, root-relative, any unit; conf1, conf2: (B, 21)

@@ -22,12 +22,13 @@ import numpy as np
 import torch
 
 from adapter import s2dhand
-from adapter.evaluate import CameraPredictions, predict_split
+from adapter.evaluate import CameraPredictions, common_frames, predict_split
 from handpose.geometry import kabsch, rotation_angle, wrist_align
 from handpose.metrics import dual_m, joint_errors
 
 INTERVALS_MM = (0.0, 40.0, 55.0, 70.0, 85.0, 100.0, math.inf)
 N_VALUES = (10, 30, 100, 300, 1000, 1200)
+_FIELDS = ("frames", "pred", "conf", "gt", "visible", "uv", "K")  # CameraPredictions, as cached
 
 
 def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> dict[str, CameraPredictions]:
@@ -38,25 +39,18 @@ def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> d
     if path.exists():
         z = np.load(path)
         cams = sorted({k.split("/")[0] for k in z.files})
-        return {c: CameraPredictions(**{f: z[f"{c}/{f}"] for f in
-                                        ("frames", "pred", "conf", "gt", "visible", "uv", "K")}) for c in cams}
+        return {c: CameraPredictions(**{f: z[f"{c}/{f}"] for f in _FIELDS}) for c in cams}
     model, _ = load_checkpoint(checkpoint)
     preds = predict_split(model, root, split)
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **{f"{c}/{f}": getattr(p, f) for c, p in preds.items()
-                                 for f in ("frames", "pred", "conf", "gt", "visible", "uv", "K")})
+    np.savez_compressed(path, **{f"{c}/{f}": getattr(p, f) for c, p in preds.items() for f in _FIELDS})
     return preds
 
 
 def true_rotation(a: CameraPredictions, b: CameraPredictions) -> np.ndarray:
     """The rig's R (view 1 -> view 2) from the labels of the common frames, (3, 3)."""
-    _, ia, ib = np.intersect1d(a.frames, b.frames, return_indices=True)
+    ia, ib = common_frames(a, b)
     return kabsch(wrist_align(a.gt[ia]).reshape(-1, 3), wrist_align(b.gt[ib]).reshape(-1, 3))
-
-
-def _common(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarray, np.ndarray]:
-    _, ia, ib = np.intersect1d(a.frames, b.frames, return_indices=True)
-    return ia, ib
 
 
 def pseudo_label_errors(a: CameraPredictions, b: CameraPredictions, r: np.ndarray, alpha: float = 0.7,
@@ -66,7 +60,7 @@ def pseudo_label_errors(a: CameraPredictions, b: CameraPredictions, r: np.ndarra
     RGR only, and both (alpha * ABM + (1 - alpha) * RGR, the paper's y). Each label is scored
     against its own view's ground truth after the evaluation's wrist and bone alignment.
     Returns {"teacher", "abm", "rgr", "abm_rgr"}: each (F,)."""
-    ia, ib = _common(a, b)
+    ia, ib = common_frames(a, b)
     j1, j2 = torch.from_numpy(a.pred[ia]), torch.from_numpy(b.pred[ib])
     c1, c2 = torch.from_numpy(a.conf[ia]), torch.from_numpy(b.conf[ib])
     g1, g2 = a.gt[ia], b.gt[ib]
@@ -99,8 +93,8 @@ def initialisation_curve(adapt_a: CameraPredictions, adapt_b: CameraPredictions,
     per-pair Kabsch) and the robust one (confidence-weighted Kabsch per pair, geodesic-median
     mean); its error against the rig's R in degrees and Dual-M (mm) of the test pairs fused
     with it."""
-    ia, ib = _common(adapt_a, adapt_b)
-    ta, tb = _common(test_a, test_b)
+    ia, ib = common_frames(adapt_a, adapt_b)
+    ta, tb = common_frames(test_a, test_b)
     j1, j2 = torch.from_numpy(adapt_a.pred[ia]), torch.from_numpy(adapt_b.pred[ib])
     w = torch.from_numpy(adapt_a.conf[ia] * adapt_b.conf[ib])
     rows = []
@@ -127,7 +121,7 @@ def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
         for c1, c2 in camera_pairs(root):
             a, b = adapt_p[c1], adapt_p[c2]
             r_true = true_rotation(a, b)
-            ia, ib = _common(a, b)
+            ia, ib = common_frames(a, b)
             r0 = s2dhand.initial_rotation(torch.from_numpy(a.pred[ia]), torch.from_numpy(b.pred[ib])).numpy()
             entry = {"headset": Path(root).name, "pair": f"{c1}-{c2}",
                      "r_true_angle_deg": float(rotation_angle(r_true)),

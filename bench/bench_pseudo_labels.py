@@ -18,7 +18,7 @@ bone-normalised network output, and heatmap-like confidences that track the erro
    times the reference's bare SVD, so the ratio to the reference's own 132 ms per pair is
    printed as well.
 2. Pseudo-label error (mean per-joint error vs the simulated truth, mm, both views) of
-   the teacher, ABM only (beta = inf, 1, e; least-squares vs bone-ratio scale), RGR only,
+   the teacher, ABM only (beta = inf, 1, e; RMS-radius vs least-squares vs bone-ratio scale), RGR only,
    and both (alpha = 0.7), with R from `initial_rotation` on the same pairs; and the same
    for worse teachers (evidence for the paper's Fig. 7 and Table 3).
 Prints tables and writes bench/results/pseudo_labels.json. CPU load is recorded.
@@ -227,12 +227,14 @@ def main(argv: list[str] | None = None) -> int:
     def quality(s: dict, r: torch.Tensor) -> list[dict]:
         q1, q2, d1, d2, t1, t2 = (torch.as_tensor(s[k]) for k in ("p1", "p2", "c1", "c2", "g1", "g2"))
         rows = [("teacher prediction", (q1, q2))]
-        rows.append(("ABM beta=inf, lsq scale", attention_merge(q1, q2, d1, d2, r)))
+        rows.append(("ABM beta=inf, rms scale", attention_merge(q1, q2, d1, d2, r)))
+        rows.append(("ABM beta=inf, lsq scale", attention_merge(q1, q2, d1, d2, r, scale="lsq")))
         rows.append(("ABM beta=inf, bone ratio", attention_merge(q1, q2, d1, d2, r, scale="bone")))
-        rows.append(("ABM beta=e, lsq scale", attention_merge(q1, q2, d1, d2, r, beta=math.e)))
-        rows.append(("ABM beta=1, lsq scale", attention_merge(q1, q2, d1, d2, r, beta=1.0)))
+        rows.append(("ABM beta=e, rms scale", attention_merge(q1, q2, d1, d2, r, beta=math.e)))
+        rows.append(("ABM beta=1, rms scale", attention_merge(q1, q2, d1, d2, r, beta=1.0)))
         rows.append(("RGR only", rotation_refine(q1, q2, r)))
-        rows.append(("ABM+RGR a=0.7, lsq", pseudo_labels(q1, q2, d1, d2, r)))
+        rows.append(("ABM+RGR a=0.7, rms", pseudo_labels(q1, q2, d1, d2, r)))
+        rows.append(("ABM+RGR a=0.7, lsq", pseudo_labels(q1, q2, d1, d2, r, scale="lsq")))
         rows.append(("ABM+RGR a=0.7, bone", pseudo_labels(q1, q2, d1, d2, r, scale="bone")))
         return [{"label": name, "mpjpe_mm": mpjpe(y[0], y[1], t1.numpy(), t2.numpy())} for name, y in rows]
 
@@ -253,12 +255,14 @@ def main(argv: list[str] | None = None) -> int:
         q = {row["label"]: row["mpjpe_mm"] for row in quality(s, r)}
         sweep.append({"teacher_err_mm": f"{lo:.0f}-{hi:.0f}" + (f" +{occ:.0%} occl" if occ else ""),
                       "r0_err_deg": float(rotation_angle(r.numpy(), R_TRUE)),
-                      "teacher": q["teacher prediction"], "abm": q["ABM beta=inf, lsq scale"],
-                      "abm_b1": q["ABM beta=1, lsq scale"], "rgr": q["RGR only"], "both": q["ABM+RGR a=0.7, lsq"],
+                      "teacher": q["teacher prediction"], "abm": q["ABM beta=inf, rms scale"],
+                      "abm_lsq": q["ABM beta=inf, lsq scale"], "abm_b1": q["ABM beta=1, rms scale"],
+                      "rgr": q["RGR only"], "both": q["ABM+RGR a=0.7, rms"],
                       "abm_bone": q["ABM beta=inf, bone ratio"]})
     print("\nBy teacher quality (Fig. 7 analogue), mm; occl: joints hidden in one view (30-60 mm, low confidence)")
     print_table(sweep, [("teacher_err_mm", "teacher error (mm)", "<18"), ("r0_err_deg", "R0 deg", ".2f"),
-                        ("teacher", "teacher", ".2f"), ("abm", "ABM", ".2f"), ("abm_b1", "ABM b=1", ".2f"),
+                        ("teacher", "teacher", ".2f"), ("abm", "ABM", ".2f"), ("abm_lsq", "ABM lsq", ".2f"),
+                        ("abm_b1", "ABM b=1", ".2f"),
                         ("rgr", "RGR", ".2f"), ("both", "ABM+RGR", ".2f"), ("abm_bone", "ABM bone", ".2f")])
 
     write_json("pseudo_labels.json", {

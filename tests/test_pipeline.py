@@ -117,3 +117,35 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     capsys.readouterr()
     assert experiments_cli(args) == 0
     assert "done, skipped" in capsys.readouterr().out
+
+
+def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_path, capsys):
+    from adapter.experiments import main as experiments_cli
+
+    common = ["--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"), "--work", str(tmp_path / "work"),
+              "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
+    assert experiments_cli(["table2", "--out", str(tmp_path / "table2"), *common]) == 0
+    assert experiments_cli(["table3", "--out", str(tmp_path / "table3"), *common, "--variants", "both", "none",
+                            "--reuse", str(tmp_path / "table2" / "cells")]) == 0
+    out = capsys.readouterr().out
+    assert "_both: same run as" in out and "_none: adapting" in out
+    cells = {c["variant"]: c for c in json.loads((tmp_path / "table3.json").read_text())}
+    assert set(cells) == {"both", "none"}
+    assert cells["none"]["config"]["use_abm"] is False and cells["none"]["config"]["use_rgr"] is False
+    assert "| cross | improved in both |" in (tmp_path / "table3.md").read_text()
+
+
+def test_study_writes_figures_and_tables(tiny_sets, tiny_model, tmp_path):
+    from adapter.study import main as study_cli
+
+    out = tmp_path / "study"
+    assert study_cli(["--checkpoint", str(tiny_model), "--data", str(tiny_sets / "h1"), "--out", str(out),
+                      "--cache", str(tmp_path / "cache")]) == 0
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert len(result["pairs"]) == 6
+    assert [r["n"] for r in result["fig6"]] == [10, 30]  # 30 adapt frames: larger N left out
+    total = sum(r["pairs"] for r in result["fig7"]["r0"]["intervals"])
+    assert total == 6 * 30
+    for suffix in ("_fig6.png", "_fig7.png"):
+        assert (tmp_path / f"study{suffix}").stat().st_size > 1000
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2  # adapt and test, reused on a rerun

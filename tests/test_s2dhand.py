@@ -227,21 +227,38 @@ def test_attention_merge_beta_inf_takes_the_confident_joint_from_the_other_view(
     torch.testing.assert_close(y2, y1 @ torch.as_tensor(R_TEST).T)
 
 
-def test_least_squares_scale_beats_the_bone_ratio(rng):
+def test_all_joint_scales_beat_the_bone_ratio(rng):
     g1, g2, a, b = _noisy_pairs(rng, 400, R_TEST, noise=6.0, scale_sd=0.03)
     a, b = torch.as_tensor(a), torch.as_tensor(b)
     conf = torch.full((400, 21), 0.5, dtype=torch.float64)
     err = {}
-    for method in ("lsq", "bone"):
+    for method in ("rms", "lsq", "bone"):
         y1, y2 = attention_merge(a, b, conf, conf, R_TEST, scale=method)
         err[method] = ((y1.numpy() - g1) ** 2).sum(-1).mean() ** 0.5 + ((y2.numpy() - g2) ** 2).sum(-1).mean() ** 0.5
     assert err["lsq"] < 0.8 * err["bone"]
+    assert err["rms"] < 0.8 * err["bone"]
+
+
+def test_rms_scale_does_not_shrink_views_that_disagree(rng):
+    """With R 40 degrees off, least squares shrinks view 2 by about cos(40°); the RMS ratio
+    keeps both views' sizes, so the merged label keeps the teacher's size."""
+    hand = torch.as_tensor(random_hand(rng, 8))
+    r_off = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), 40.0)
+    j2 = 2.0 * hand @ torch.as_tensor(R_TEST @ r_off).T  # view 2 disagrees with R by 40 degrees
+    rms = relative_scale(hand, j2, R_TEST, "rms").numpy()
+    lsq = relative_scale(hand, j2, R_TEST, "lsq").numpy()
+    np.testing.assert_allclose(rms, 0.5, rtol=1e-9)
+    assert np.all(lsq < 0.5 * 0.95)
+    conf = torch.full((8, 21), 0.5, dtype=torch.float64)
+    y1, _ = attention_merge(hand, j2, conf, conf, R_TEST, beta=1.0)  # rms by default
+    size = lambda x: x.norm(dim=-1).mean()  # noqa: E731
+    assert abs(float(size(y1) / size(hand)) - 1.0) < 0.1
 
 
 def test_relative_scale_guards():
     hand = torch.as_tensor(random_hand(np.random.default_rng(3), 1))
     zeros = torch.zeros_like(hand)
-    for method in ("lsq", "bone"):
+    for method in ("rms", "lsq", "bone"):
         for a, b in ((hand, zeros), (zeros, hand), (zeros, zeros)):
             s = relative_scale(a, b, R_TEST, method)
             assert torch.isfinite(s).all() and bool((s > 0).all())

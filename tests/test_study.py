@@ -29,7 +29,7 @@ def _views(rng, n, r, noise):
 
 def test_pseudo_labels_exact_on_consistent_views():
     rng = np.random.default_rng(0)
-    r = axis_angle_to_matrix(np.array([0.1, 0.7, -0.2]))
+    r = axis_angle_to_matrix(np.array([0.1, 0.7, -0.2]), 40.0)
     a, b = _views(rng, 16, r, noise=0.0)
     assert rotation_angle(true_rotation(a, b), r) < 1e-6
     errs = pseudo_label_errors(a, b, r)
@@ -40,11 +40,11 @@ def test_pseudo_labels_exact_on_consistent_views():
 
 def test_merging_with_the_true_rotation_beats_the_noisy_teacher():
     rng = np.random.default_rng(1)
-    r = axis_angle_to_matrix(np.array([0.0, 0.6, 0.1]))
+    r = axis_angle_to_matrix(np.array([0.0, 1.0, 0.1]), 35.0)
     a, b = _views(rng, 64, r, noise=8.0)
     errs = pseudo_label_errors(a, b, r, beta=1.0)  # plain average of two independent noises
     assert errs["abm"].mean() < 0.85 * errs["teacher"].mean()
-    wrong = axis_angle_to_matrix(np.array([0.0, -0.3, 0.1]))  # 52 deg off
+    wrong = axis_angle_to_matrix(np.array([0.0, 1.0, 0.1]), -15.0)  # 50 deg off
     assert pseudo_label_errors(a, b, wrong, beta=1.0)["abm"].mean() > errs["teacher"].mean()
 
 
@@ -59,7 +59,7 @@ def test_by_interval_partitions_the_pairs():
 
 def test_initialisation_curve_converges_with_n():
     rng = np.random.default_rng(2)
-    r = axis_angle_to_matrix(np.array([0.5, 0.2, 0.3]))
+    r = axis_angle_to_matrix(np.array([0.5, 0.2, 0.3]), 50.0)
     a, b = _views(rng, 300, r, noise=15.0)
     ta, tb = _views(rng, 20, r, noise=15.0)
     rows = initialisation_curve(a, b, ta, tb, r, ns=(10, 300, 1000))
