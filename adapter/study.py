@@ -110,14 +110,21 @@ def initialisation_curve(adapt_a: CameraPredictions, adapt_b: CameraPredictions,
     return rows
 
 
+def orientation_error(c: CameraPredictions) -> np.ndarray:
+    """Per-frame angle (degrees) of the rotation that best maps the wrist-aligned prediction
+    onto the ground truth: how wrong the predicted 3D orientation of the hand is. (F,)"""
+    return rotation_angle(kabsch(wrist_align(c.pred), wrist_align(c.gt)))
+
+
 def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
     """Fig. 6 and Fig. 7 data over every camera pair of every headset."""
     from adapter.data.datasets import camera_pairs
 
-    pairs, pooled = [], {}
+    pairs, pooled, orientation = [], {}, {}
     for root in roots:
         adapt_p = cached_predictions(checkpoint, root, "adapt", cache)
         test_p = cached_predictions(checkpoint, root, "test", cache)
+        orientation[Path(root).name] = {cam: float(np.median(orientation_error(c))) for cam, c in adapt_p.items()}
         for c1, c2 in camera_pairs(root):
             a, b = adapt_p[c1], adapt_p[c2]
             r_true = true_rotation(a, b)
@@ -142,12 +149,16 @@ def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
     fig6 = [{"n": n, **{k: float(np.mean([next(r[k] for r in p["init_curve"] if r["n"] == n) for p in pairs]))
                         for k in ("paper_r_error_deg", "robust_r_error_deg", "paper_dual_m", "robust_dual_m")}}
             for n in ns]
-    return {"checkpoint": checkpoint, "data": roots, "pairs": pairs, "fig6": fig6, "fig7": fig7}
+    return {"checkpoint": checkpoint, "data": roots, "pairs": pairs, "fig6": fig6, "fig7": fig7,
+            "median_orientation_error_deg": orientation}
 
 
 def markdown(result: dict) -> str:
     lines = [f"Checkpoint `{result['checkpoint']}`, data {', '.join(result['data'])}; "
              f"{len(result['pairs'])} camera pairs, their `adapt` splits.", "",
+             "Median per-frame orientation error of the predictions (°, Kabsch angle prediction -> truth): " +
+             "; ".join(f"{h} " + ", ".join(f"{c} {v:.0f}" for c, v in cams.items())
+                       for h, cams in result["median_orientation_error_deg"].items()), "",
              "Fig. 6: initial R against N (mean over pairs)", "",
              "| N | R error paper (°) | R error robust (°) | Dual-M paper R (mm) | Dual-M robust R (mm) |",
              "| --- | --- | --- | --- | --- |"]

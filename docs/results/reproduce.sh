@@ -14,9 +14,12 @@ $PY -m adapter study --checkpoint models/pretrained/detnet_light.pt --data data/
 # Table 2: all 6 pairs of both headsets, cross-domain and in-domain pre-training
 $PY -m adapter experiments table2 --pretrained $CROSS $IN --data data/h1 data/h2 --out docs/results/table2 "${SIZE[@]}"
 $PY -m adapter study --checkpoint models/pretrained/detnet_light_indomain.pt --data data/h1 data/h2 --out docs/results/study_in
-# Table 3 (ablation) and Table 5 (alpha, beta): 4 pairs, cross-domain; Table 2's cells are reused
+# Table 3 (ablation): 4 pairs cross-domain, 2 in-domain; Table 5 (alpha, beta): 2 pairs,
+# cross-domain. Cells identical to Table 2's (ABM + RGR, alpha 0.7, beta inf) are copied.
 PAIRS=(--pairs top_left-top_right bottom_left-bottom_right)
 $PY -m adapter experiments table3 --pretrained $CROSS --data data/h1 data/h2 --out docs/results/table3 \
     "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells
-$PY -m adapter experiments table5 --pretrained $CROSS --data data/h1 data/h2 --out docs/results/table5 \
+$PY -m adapter experiments table5 --pretrained $CROSS --data data/h1 --out docs/results/table5 \
     "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells docs/results/table3/cells
+$PY -m adapter experiments table3 --pretrained $IN --data data/h1 --out docs/results/table3 \
+    "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells
