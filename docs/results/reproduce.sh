@@ -23,3 +23,6 @@ $PY -m adapter experiments table5 --pretrained $CROSS --data data/h1 --out docs/
     "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells docs/results/table3/cells
 $PY -m adapter experiments table3 --pretrained $IN --data data/h1 --out docs/results/table3 \
     "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells
+# One longer in-domain cell: 2 epochs on all 1200 adapt pairs (74 steps)
+$PY -m adapter experiments table2 --pretrained $IN --data data/h1 --out docs/results/table2_longer \
+    --epochs 2 --pairs top_left-top_right
