@@ -26,3 +26,6 @@ $PY -m adapter experiments table3 --pretrained $IN --data data/h1 --out docs/res
 # One longer in-domain cell: 2 epochs on all 1200 adapt pairs (74 steps)
 $PY -m adapter experiments table2 --pretrained $IN --data data/h1 --out docs/results/table2_longer \
     --epochs 2 --pairs top_left-top_right
+# Fig. 6 after adaptation: N = 10 / 100 / 1000 pairs for the initial R
+$PY -m adapter experiments fig6 --pretrained $CROSS --data data/h1 --out docs/results/fig6_adapted \
+    "${SIZE[@]}" "${PAIRS[@]}" --reuse docs/results/table2/cells
