@@ -116,15 +116,24 @@ def orientation_error(c: CameraPredictions) -> np.ndarray:
     return rotation_angle(kabsch(wrist_align(c.pred), wrist_align(c.gt)))
 
 
+def mean_pose_error(c: CameraPredictions) -> float:
+    """Mean per-joint error (mm) of an oracle constant predictor: the split's mean
+    wrist-aligned ground-truth pose, the same for every frame (a floor a model must beat)."""
+    g = wrist_align(c.gt)
+    return float(joint_errors(np.broadcast_to(g.mean(0), g.shape), c.gt).mean())
+
+
 def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
     """Fig. 6 and Fig. 7 data over every camera pair of every headset."""
     from adapter.data.datasets import camera_pairs
 
-    pairs, pooled, orientation = [], {}, {}
+    pairs, pooled, orientation, mean_pose = [], {}, {}, {}
     for root in roots:
         adapt_p = cached_predictions(checkpoint, root, "adapt", cache)
         test_p = cached_predictions(checkpoint, root, "test", cache)
         orientation[Path(root).name] = {cam: float(np.median(orientation_error(c))) for cam, c in adapt_p.items()}
+        mean_pose[Path(root).name] = {cam: {"model": float(joint_errors(c.pred, c.gt).mean()),
+                                            "mean_pose": float(mean_pose_error(c))} for cam, c in adapt_p.items()}
         for c1, c2 in camera_pairs(root):
             a, b = adapt_p[c1], adapt_p[c2]
             r_true = true_rotation(a, b)
@@ -150,7 +159,7 @@ def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
                         for k in ("paper_r_error_deg", "robust_r_error_deg", "paper_dual_m", "robust_dual_m")}}
             for n in ns]
     return {"checkpoint": checkpoint, "data": roots, "pairs": pairs, "fig6": fig6, "fig7": fig7,
-            "median_orientation_error_deg": orientation}
+            "median_orientation_error_deg": orientation, "model_vs_mean_pose_mm": mean_pose}
 
 
 def markdown(result: dict) -> str:
@@ -159,6 +168,9 @@ def markdown(result: dict) -> str:
              "Median per-frame orientation error of the predictions (°, Kabsch angle prediction -> truth): " +
              "; ".join(f"{h} " + ", ".join(f"{c} {v:.0f}" for c, v in cams.items())
                        for h, cams in result["median_orientation_error_deg"].items()), "",
+             "Per-camera error of the model vs an oracle constant mean pose (mm): " +
+             "; ".join(f"{h} " + ", ".join(f"{c} {v['model']:.1f} vs {v['mean_pose']:.1f}" for c, v in cams.items())
+                       for h, cams in result["model_vs_mean_pose_mm"].items()), "",
              "Fig. 6: initial R against N (mean over pairs)", "",
              "| N | R error paper (°) | R error robust (°) | Dual-M paper R (mm) | Dual-M robust R (mm) |",
              "| --- | --- | --- | --- | --- |"]

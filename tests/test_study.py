@@ -88,3 +88,14 @@ def test_variant_table_ranks_and_counts():
     table = variant_table(cells, list(VARIANTS["table3"]))
     assert "| cross | h1 | a-b | 62.0 / 56.0 | 61.0 / 56.5 | 60.0 / 55.0 | 60.5 / 55.5 | 59.0 / 54.0 |" in table
     assert "| cross | improved in both | | | 0/1 | 1/1 | 1/1 | 1/1 |" in table
+
+
+def test_mean_pose_floor():
+    from adapter.study import mean_pose_error
+
+    rng = np.random.default_rng(4)
+    r = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), 20.0)
+    a, _ = _views(rng, 8, r, noise=0.0)
+    assert mean_pose_error(a) > 1.0  # different hands: a constant pose is wrong
+    same = CameraPredictions(a.frames, a.pred, a.conf, np.broadcast_to(a.gt[:1], a.gt.shape).copy(), a.visible)
+    assert mean_pose_error(same) < 1e-9
