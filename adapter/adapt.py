@@ -66,6 +66,12 @@ class AdaptConfig:
     stop_after: int = 0  # end this invocation after N steps, resumable (0: never)
 
 
+def config_record(cfg: AdaptConfig) -> dict:
+    """The config as stored in checkpoints, logs and experiment cells (JSON types: tuples
+    become lists, inf stays a float), so stored and fresh configs compare equal."""
+    return json.loads(json.dumps(asdict(cfg), default=str))
+
+
 @dataclass
 class PairSet:
     """Unlabeled pairs in memory: images1, images2 (N, 3, S, S) uint8; frame ids (N,)."""
@@ -173,7 +179,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
         save_checkpoint(last, student, teacher=teacher.state_dict(), optimizer=opt.state_dict(),
                         rotation=r, rotation0=r0, epoch=epoch, step=step, history=history,
                         steps_log=steps_log, elapsed_s=elapsed, reference_bone_mm=bone_mm,
-                        adapt_config=json.loads(json.dumps(asdict(cfg), default=str)))
+                        adapt_config=config_record(cfg))
 
     steps_per_epoch = len(pairs) // cfg.batch_size
     if steps_per_epoch == 0:
@@ -233,7 +239,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                             for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
                             "r_drift_deg": ep[-1]["r_drift_deg"]})
             save(epoch + 1, 0)
-    summary = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "pairs": len(pairs),
+    summary = {"config": config_record(cfg), "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
                "rotation0": r0.tolist(), "rotation": r.tolist(),
                "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))}

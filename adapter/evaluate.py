@@ -55,6 +55,13 @@ def common_frames(a: CameraPredictions, b: CameraPredictions) -> tuple[np.ndarra
     return ia, ib
 
 
+def true_rotation(a: CameraPredictions, b: CameraPredictions) -> np.ndarray:
+    """The rig's R (view 1 -> view 2) from the labels of the common frames: one Kabsch over
+    all their wrist-aligned joints, exact for a rigid rig. (3, 3)"""
+    ia, ib = common_frames(a, b)
+    return kabsch(wrist_align(a.gt[ia]).reshape(-1, 3), wrist_align(b.gt[ib]).reshape(-1, 3))
+
+
 def evaluate_pair(a: CameraPredictions, b: CameraPredictions, r_learned: np.ndarray | None = None) -> dict:
     """Mono-M, Dual-M (R from the predictions, the paper's convention), and the R error of
     one camera pair; with `r_learned` (an adapted model's R) also Dual-M and the R error
@@ -64,7 +71,7 @@ def evaluate_pair(a: CameraPredictions, b: CameraPredictions, r_learned: np.ndar
         raise ValueError("the two cameras share no frame")
     pa, pb, ga, gb = a.pred[ia], b.pred[ib], a.gt[ia], b.gt[ib]
     r_est = mean_rotation(kabsch(wrist_align(pa), wrist_align(pb)))
-    r_true = kabsch(wrist_align(ga).reshape(-1, 3), wrist_align(gb).reshape(-1, 3))
+    r_true = true_rotation(a, b)
     return {"frames": int(len(ia)),
             "mono_m": mono_m(pa, pb, ga, gb),
             "dual_m": dual_m(pa, pb, ga, gb, r_est),

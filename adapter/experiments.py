@@ -25,12 +25,12 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, adapt
+from adapter.adapt import AdaptConfig, adapt, config_record
 from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split
 
@@ -94,6 +94,17 @@ def relative(before: float, after: float) -> float:
     return 100.0 * (before - after) / before
 
 
+def mean_relative(cells: list[dict], metric: str) -> float:
+    """Mean relative improvement (%) of `metric` ("mono_m" or "dual_m") over the cells."""
+    return float(np.mean([relative(c["baseline"][metric], c["s2dhand"][metric]) for c in cells]))
+
+
+def improved_in_both(cells: list[dict]) -> int:
+    """How many cells are better after adaptation in Mono-M and in Dual-M."""
+    return sum(c["s2dhand"]["mono_m"] < c["baseline"]["mono_m"] and c["s2dhand"]["dual_m"] < c["baseline"]["dual_m"]
+               for c in cells)
+
+
 def table2(cells: list[dict]) -> str:
     """Baseline vs S2DHand per pair, Mono-M and Dual-M, with relative improvements."""
     lines = ["| setting | headset | pair | Mono-M base | Mono-M S2DHand | Δ% | Dual-M base | Dual-M S2DHand | Δ% "
@@ -106,10 +117,7 @@ def table2(cells: list[dict]) -> str:
                      f"{a['r_learned_error_deg']:.1f} |")
     for setting in sorted({c["setting"] for c in cells}):
         cs = [c for c in cells if c["setting"] == setting]
-        mono = np.mean([relative(c["baseline"]["mono_m"], c["s2dhand"]["mono_m"]) for c in cs])
-        dual = np.mean([relative(c["baseline"]["dual_m"], c["s2dhand"]["dual_m"]) for c in cs])
-        better = sum(c["s2dhand"]["mono_m"] < c["baseline"]["mono_m"] and
-                     c["s2dhand"]["dual_m"] < c["baseline"]["dual_m"] for c in cs)
+        mono, dual, better = mean_relative(cs, "mono_m"), mean_relative(cs, "dual_m"), improved_in_both(cs)
         lines.append(f"| {setting} | mean | {len(cs)} pairs | | | {mono:+.1f} | | | {dual:+.1f} | | |")
         lines.append(f"| {setting} | | improved in both | {better}/{len(cs)} | | | | | | | |")
     return "\n".join(lines) + "\n"
@@ -134,12 +142,9 @@ def variant_table(cells: list[dict], variants: list[str]) -> str:
         mono, dual, both = [], [], []
         for v in variants:
             done = [g[v] for g in gs if v in g]
-            mono.append(f"{np.mean([relative(c['baseline']['mono_m'], c['s2dhand']['mono_m']) for c in done]):+.1f}"
-                        if done else "-")
-            dual.append(f"{np.mean([relative(c['baseline']['dual_m'], c['s2dhand']['dual_m']) for c in done]):+.1f}"
-                        if done else "-")
-            better = sum(c["s2dhand"]["mono_m"] < c["baseline"]["mono_m"] and
-                         c["s2dhand"]["dual_m"] < c["baseline"]["dual_m"] for c in done)
+            mono.append(f"{mean_relative(done, 'mono_m'):+.1f}" if done else "-")
+            dual.append(f"{mean_relative(done, 'dual_m'):+.1f}" if done else "-")
+            better = improved_in_both(done)
             both.append(f"{better}/{len(done)}")
         lines.append(f"| {setting} | mean Δ% Mono-M | {len(gs)} pairs | | " + " | ".join(mono) + " |")
         lines.append(f"| {setting} | mean Δ% Dual-M | | | " + " | ".join(dual) + " |")
@@ -179,8 +184,6 @@ def main(argv: list[str] | None = None) -> int:
 
     def write_tables() -> list[dict]:
         cells = [json.loads(f.read_text()) for f in sorted(cells_dir.glob("*.json"))]
-        for c in cells:
-            c.setdefault("variant", "")
         a.out.with_suffix(".json").write_text(json.dumps(cells, indent=2) + "\n")
         a.out.with_suffix(".md").write_text(render(a.table, cells))
         return cells
@@ -194,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         cfg = replace(base, checkpoint=ck, data=root, cams=cams, out=str(a.work / a.out.name / name),
                       **variants[variant])
-        config = json.loads(json.dumps(asdict(cfg), default=str))
+        config = config_record(cfg)
         found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config)
         if found is not None:
             cell = {**json.loads(found.read_text()), "variant": variant, "reused_from": str(found)}

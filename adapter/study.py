@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from adapter import s2dhand
-from adapter.evaluate import CameraPredictions, common_frames, predict_split
+from adapter.evaluate import CameraPredictions, common_frames, predict_split, true_rotation
 from handpose.geometry import kabsch, rotation_angle, wrist_align
 from handpose.metrics import dual_m, joint_errors
 
@@ -32,10 +32,15 @@ _FIELDS = ("frames", "pred", "conf", "gt", "visible", "uv", "K")  # CameraPredic
 
 
 def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> dict[str, CameraPredictions]:
-    """Every camera's predictions on one split, computed once per (checkpoint, root, split)."""
+    """Every camera's predictions on one split, computed once per (checkpoint file's bytes,
+    root, split): the key hashes the checkpoint, so a retrained model never reads stale
+    predictions cached under the same file name."""
+    import hashlib
+
     from adapter.checkpoint import load_checkpoint
 
-    path = cache / f"{Path(checkpoint).stem}_{Path(root).name}_{split}.npz"
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()[:12]
+    path = cache / f"{Path(checkpoint).stem}-{digest}_{Path(root).name}_{split}.npz"
     if path.exists():
         z = np.load(path)
         cams = sorted({k.split("/")[0] for k in z.files})
@@ -45,12 +50,6 @@ def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> d
     cache.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **{f"{c}/{f}": getattr(p, f) for c, p in preds.items() for f in _FIELDS})
     return preds
-
-
-def true_rotation(a: CameraPredictions, b: CameraPredictions) -> np.ndarray:
-    """The rig's R (view 1 -> view 2) from the labels of the common frames, (3, 3)."""
-    ia, ib = common_frames(a, b)
-    return kabsch(wrist_align(a.gt[ia]).reshape(-1, 3), wrist_align(b.gt[ib]).reshape(-1, 3))
 
 
 def pseudo_label_errors(a: CameraPredictions, b: CameraPredictions, r: np.ndarray, alpha: float = 0.7,
@@ -153,7 +152,7 @@ def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
     for r_name, errs in pooled.items():
         cat = {k: np.concatenate(v) for k, v in errs.items()}
         fig7[r_name] = {"mean": {k: float(v.mean()) for k, v in cat.items()},
-                        "intervals": by_interval(cat["teacher"], {k: v for k, v in cat.items()})}
+                        "intervals": by_interval(cat["teacher"], cat)}
     ns = [r["n"] for r in pairs[0]["init_curve"]]
     fig6 = [{"n": n, **{k: float(np.mean([next(r[k] for r in p["init_curve"] if r["n"] == n) for p in pairs]))
                         for k in ("paper_r_error_deg", "robust_r_error_deg", "paper_dual_m", "robust_dual_m")}}

@@ -5,9 +5,9 @@ import math
 
 import numpy as np
 
-from adapter.evaluate import CameraPredictions
+from adapter.evaluate import CameraPredictions, true_rotation
 from adapter.experiments import VARIANTS, find_reusable, variant_table
-from adapter.study import by_interval, initialisation_curve, pseudo_label_errors, true_rotation
+from adapter.study import by_interval, initialisation_curve, pseudo_label_errors
 from handpose.geometry import axis_angle_to_matrix, rotation_angle
 from tests.conftest import random_hand
 
