@@ -9,7 +9,8 @@ into memory (20k crops = 1 GB as uint8). Checkpoints (`last.pt`) carry the full
 configuration and the optimiser, scheduler and progress, are written atomically every epoch
 and on SIGTERM/SIGINT, and `--resume` continues bit for bit: each step's random draws are a
 function of (seed, epoch, step) only. Cross-domain = `--data` the source domain; in-domain =
-`--data` a headset set's `train` split (its four cameras pooled as single views).
+`--data` a headset set's `train` split (its four cameras pooled as single views), from
+scratch or `--init` the source model (fine-tuning: the shipped in-domain model; see README).
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ class PretrainConfig:
     limit: int = 0  # use only the first N crops (0: all); for tests and quick looks
     threads: int = 0  # torch intra-op threads (0: torch's default)
     stop_after: int = 0  # end this invocation after N steps with a resumable state (0: never)
+    init: str = ""  # start from this checkpoint's weights (fresh optimiser and schedule); "": random
     augmentation: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -138,7 +140,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
 
     torch.manual_seed(cfg.seed)
     # channels_last: measured 25% faster for bf16 convolutions on this CPU (oneDNN/AMX).
-    model = build_detnet(cfg.trunk).train().to(memory_format=torch.channels_last)
+    model = load_checkpoint(cfg.init, trunk=cfg.trunk)[0] if cfg.init else build_detnet(cfg.trunk)
+    model = model.train().to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = len(crops) // cfg.batch_size
     if steps_per_epoch == 0:
@@ -245,11 +248,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--stop-after", type=int, default=0, help="stop after N steps, resumable")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--init", default="", help="start from this checkpoint's weights (e.g. in-domain "
+                   "fine-tuning of the source model); the optimiser and schedule start fresh")
     a = p.parse_args(argv)
     cfg = PretrainConfig(data=tuple(a.data), split=a.split, out=a.out, trunk=a.trunk, epochs=a.epochs,
                          batch_size=a.batch_size, lr=a.lr, warmup_steps=a.warmup_steps, bf16=a.bf16,
                          augment=a.augment, seed=a.seed, limit=a.limit, threads=a.threads,
-                         stop_after=a.stop_after)
+                         stop_after=a.stop_after, init=a.init)
     print("config:", json.dumps(asdict(cfg)))
     summary = pretrain(cfg, resume=a.resume)
     return 0 if summary["finished"] else 130

@@ -50,6 +50,17 @@ def test_resume_continues_bit_for_bit(tmp_path):
     assert [h["loss"] for h in full["history"]] == [h["loss"] for h in resumed["history"]]
 
 
+def test_init_starts_from_a_checkpoint_and_records_it(tmp_path):
+    crops = dot_crops()
+    first = pretrain(_cfg(tmp_path / "a", epochs=4, augment=False), crops=crops)
+    tuned = pretrain(_cfg(tmp_path / "b", epochs=1, augment=False, init=first["checkpoint"]), crops=crops)
+    scratch = pretrain(_cfg(tmp_path / "c", epochs=1, augment=False), crops=crops)
+    # one epoch from the trained weights stays near where they ended; from scratch it does not
+    assert tuned["history"][0]["loss"] < 0.9 * scratch["history"][0]["loss"]
+    _, payload = load_checkpoint(tuned["checkpoint"])
+    assert payload["pretrain_config"]["init"] == first["checkpoint"]
+
+
 def test_sigterm_becomes_a_clean_stop_flag():
     with stop_on_signal() as flag:
         os.kill(os.getpid(), signal.SIGTERM)
