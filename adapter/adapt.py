@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from adapter import s2dhand
-from adapter.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
 from adapter.detnet import DetNet
 from adapter.loss import detnet_loss, make_targets
 from adapter.pretrain import epoch_batches, stop_on_signal
@@ -70,6 +70,27 @@ def config_record(cfg: AdaptConfig) -> dict:
     """The config as stored in checkpoints, logs and experiment cells (JSON types: tuples
     become lists, inf stays a float), so stored and fresh configs compare equal."""
     return json.loads(json.dumps(asdict(cfg), default=str))
+
+
+class StaleStateError(ValueError):
+    """A resumable state in --out that was made from another pre-trained model or config."""
+
+
+def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Path) -> None:
+    """Refuse to continue a state that is not this run: a different pre-trained file (same
+    name, new bytes included) or different settings. Only the length (epochs, stop_after) may
+    differ: a finished run can be extended."""
+    free = ("epochs", "stop_after")
+    stored = {k: v for k, v in state.get("adapt_config", {}).items() if k not in free}
+    wanted = {k: v for k, v in config_record(cfg).items() if k not in free}
+    if state.get("source_sha256") != source_sha256:
+        raise StaleStateError(f"{path} was made from another pre-trained model than {cfg.checkpoint} "
+                              f"(sha256 {str(state.get('source_sha256'))[:12]} vs {source_sha256[:12]}); "
+                              "delete it or choose another --out")
+    if stored != wanted:
+        diff = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
+        raise StaleStateError(f"{path} was made with other settings ({', '.join(diff)}); "
+                              "delete it or choose another --out")
 
 
 @dataclass
@@ -152,6 +173,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
+    source_sha256 = file_sha256(cfg.checkpoint)
     bone_mm = float(payload.get("reference_bone_mm", 80.0))
     student.to(memory_format=torch.channels_last)  # 25% faster bf16 convolutions here
     teacher = copy.deepcopy(student).eval()
@@ -161,6 +183,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
     start_epoch, start_step, history, steps_log, elapsed = 0, 0, [], [], 0.0
     if resume and last.exists():
         state = read_checkpoint(last)
+        check_resumable(state, cfg, source_sha256, last)
         student.load_state_dict(state["state_dict"])
         teacher.load_state_dict(state["teacher"])
         opt.load_state_dict(state["optimizer"])
@@ -179,7 +202,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
         save_checkpoint(last, student, teacher=teacher.state_dict(), optimizer=opt.state_dict(),
                         rotation=r, rotation0=r0, epoch=epoch, step=step, history=history,
                         steps_log=steps_log, elapsed_s=elapsed, reference_bone_mm=bone_mm,
-                        adapt_config=config_record(cfg))
+                        adapt_config=config_record(cfg), source_sha256=source_sha256)
 
     steps_per_epoch = len(pairs) // cfg.batch_size
     if steps_per_epoch == 0:
@@ -239,7 +262,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                             for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
                             "r_drift_deg": ep[-1]["r_drift_deg"]})
             save(epoch + 1, 0)
-    summary = {"config": config_record(cfg), "pairs": len(pairs),
+    summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
                "rotation0": r0.tolist(), "rotation": r.tolist(),
                "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))}
@@ -247,7 +270,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
         final = out / "adapted.pt"
         save_checkpoint(final, teacher, rotation=r, rotation0=r0, reference_bone_mm=bone_mm,
                         cams=list(cfg.cams), pairs_fingerprint=pairs_fingerprint(pairs), n_pairs=len(pairs),
-                        adapt_config=summary["config"], history=history)
+                        adapt_config=summary["config"], source_sha256=source_sha256, history=history)
         summary["checkpoint"] = str(final)
     (out / "log.json").write_text(json.dumps({**summary, "steps": steps_log}, indent=2) + "\n")
     if history:

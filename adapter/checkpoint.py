@@ -5,6 +5,7 @@ interrupted save never leaves a half-written checkpoint behind."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,15 @@ FORMAT = "s2dhand-detnet/1"
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used: unreadable, foreign, or of the wrong trunk."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (hex): what identifies a checkpoint, whatever its name."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def save_checkpoint(path: str | Path, model: DetNet, **extra: Any) -> Path:

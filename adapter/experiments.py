@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, adapt, config_record
-from adapter.checkpoint import load_checkpoint
+from adapter.adapt import AdaptConfig, StaleStateError, adapt, config_record
+from adapter.checkpoint import file_sha256, load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split
 
 
@@ -53,17 +53,20 @@ def pair_name(a: str, b: str) -> str:
     return f"{a}-{b}"
 
 
-def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict) -> bool:
-    """Whether a finished cell is the very adaptation asked for (its output folder aside)."""
+def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict, source_sha256: str) -> bool:
+    """Whether a finished cell is the very adaptation asked for (its output folder aside):
+    same cell, same settings and the same pre-trained bytes (a cell without a recorded hash
+    is never reused: its model file may have been replaced since)."""
     strip = lambda c: {k: v for k, v in c.items() if k != "out"}  # noqa: E731
     return (cell["setting"], cell["headset"], cell["pair"]) == (setting, headset, pair) and \
-        strip(cell["config"]) == strip(config)
+        strip(cell["config"]) == strip(config) and cell.get("source_sha256") == source_sha256
 
 
-def find_reusable(dirs: list[Path], setting: str, headset: str, pair: str, config: dict) -> Path | None:
+def find_reusable(dirs: list[Path], setting: str, headset: str, pair: str, config: dict,
+                  source_sha256: str) -> Path | None:
     for d in dirs:
         for f in sorted(d.glob("*.json")):
-            if _same_run(json.loads(f.read_text()), setting, headset, pair, config):
+            if _same_run(json.loads(f.read_text()), setting, headset, pair, config, source_sha256):
                 return f
     return None
 
@@ -75,7 +78,13 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     model, _ = load_checkpoint(checkpoint)
     preds = predict_split(model, root, "test", cameras=list(cams))
     before = evaluate_pair(preds[cams[0]], preds[cams[1]])
-    summary = adapt(cfg, resume=True)
+    try:
+        summary = adapt(cfg, resume=True)
+    except StaleStateError as exc:  # a work folder left by another model or config: start over
+        print(f"starting afresh: {exc}")
+        for name in ("last.pt", "adapted.pt", "log.json"):
+            (Path(cfg.out) / name).unlink(missing_ok=True)
+        summary = adapt(cfg, resume=True)
     if not summary["finished"]:
         raise KeyboardInterrupt("adaptation interrupted")
     adapted, payload = load_checkpoint(summary["checkpoint"])
@@ -84,7 +93,7 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     cell = {"setting": setting, "headset": Path(root).name, "pair": pair_name(*cams), "variant": variant,
             "baseline": before, "s2dhand": after, "adapt_seconds": summary["adapt_seconds"],
             "cell_seconds": time.perf_counter() - t0, "epochs": cfg.epochs, "pairs": summary["pairs"],
-            "config": summary["config"]}
+            "config": summary["config"], "source_sha256": summary["source_sha256"]}
     path.write_text(json.dumps(cell, indent=2) + "\n")
     return cell
 
@@ -198,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(base, checkpoint=ck, data=root, cams=cams, out=str(a.work / a.out.name / name),
                       **variants[variant])
         config = config_record(cfg)
-        found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config)
+        found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config, file_sha256(ck))
         if found is not None:
             cell = {**json.loads(found.read_text()), "variant": variant, "reused_from": str(found)}
             path.write_text(json.dumps(cell, indent=2) + "\n")

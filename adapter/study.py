@@ -35,11 +35,9 @@ def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> d
     """Every camera's predictions on one split, computed once per (checkpoint file's bytes,
     root, split): the key hashes the checkpoint, so a retrained model never reads stale
     predictions cached under the same file name."""
-    import hashlib
+    from adapter.checkpoint import file_sha256, load_checkpoint
 
-    from adapter.checkpoint import load_checkpoint
-
-    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()[:12]
+    digest = file_sha256(checkpoint)[:12]
     path = cache / f"{Path(checkpoint).stem}-{digest}_{Path(root).name}_{split}.npz"
     if path.exists():
         z = np.load(path)

@@ -104,6 +104,39 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     assert torch.equal(pa["rotation"], pb["rotation"])
 
 
+def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_model, tmp_path, capsys):
+    """A retrained model saved under the old name must not pick up the old run's state (it
+    did: the runner's work folder handed back the previous model's adapted weights)."""
+    import shutil
+
+    from adapter.adapt import AdaptConfig, StaleStateError, adapt, load_pairs
+    from adapter.experiments import main as experiments_cli
+
+    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    model = tmp_path / "model.pt"
+    shutil.copy(tiny_model, model)
+    base = dict(checkpoint=str(model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
+                out=str(tmp_path / "run"), epochs=1, batch_size=8, bf16=False, rgr_iters=3)
+    done = adapt(AdaptConfig(**base), pairs=pairs)
+    assert done["finished"] and len(done["source_sha256"]) == 64
+    with pytest.raises(StaleStateError, match="other settings .*alpha"):
+        adapt(AdaptConfig(**{**base, "alpha": 0.5}), resume=True, pairs=pairs)
+    assert adapt(AdaptConfig(**{**base, "epochs": 2}), resume=True, pairs=pairs)["finished"]  # extending is fine
+    model.write_bytes(model.read_bytes() + b"\0")  # same name, other bytes (torch ignores the tail)
+    with pytest.raises(StaleStateError, match="another pre-trained model"):
+        adapt(AdaptConfig(**{**base, "epochs": 2}), resume=True, pairs=pairs)
+    # the runner starts such a cell afresh instead of reporting the old model's result
+    args = ["table2", "--pretrained", f"cross={model}", "--data", str(tiny_sets / "h1"), "--out",
+            str(tmp_path / "t2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
+            "--pairs", "top_left-bottom_right"]
+    assert experiments_cli(args) == 0
+    (tmp_path / "t2" / "cells" / "cross_h1_top_left-bottom_right.json").unlink()
+    model.write_bytes(model.read_bytes() + b"\0")
+    capsys.readouterr()
+    assert experiments_cli(args) == 0
+    assert "starting afresh" in capsys.readouterr().out
+
+
 def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 

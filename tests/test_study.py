@@ -75,11 +75,15 @@ def _cell(variant, config, mono=60.0, dual=55.0):
 
 def test_reuse_finds_only_the_identical_run(tmp_path):
     config = {"alpha": 0.7, "beta": math.inf, "use_abm": True, "out": "runs/x"}
-    (tmp_path / "c.json").write_text(json.dumps(_cell("", config)))
+    (tmp_path / "c.json").write_text(json.dumps({**_cell("", config), "source_sha256": "aa"}))
+    (tmp_path / "d.json").write_text(json.dumps(_cell("", {**config, "alpha": 0.3})))  # no hash recorded
     same = {**config, "out": "runs/elsewhere"}
-    assert find_reusable([tmp_path], "cross", "h1", "a-b", same) == tmp_path / "c.json"
-    assert find_reusable([tmp_path], "cross", "h1", "a-b", {**same, "alpha": 0.5}) is None
-    assert find_reusable([tmp_path], "in", "h1", "a-b", same) is None
+    assert find_reusable([tmp_path], "cross", "h1", "a-b", same, "aa") == tmp_path / "c.json"
+    assert find_reusable([tmp_path], "cross", "h1", "a-b", {**same, "alpha": 0.5}, "aa") is None
+    assert find_reusable([tmp_path], "in", "h1", "a-b", same, "aa") is None
+    # the same file name with other bytes (a retrained model) is another run
+    assert find_reusable([tmp_path], "cross", "h1", "a-b", same, "bb") is None
+    assert find_reusable([tmp_path], "cross", "h1", "a-b", {**same, "alpha": 0.3}, "aa") is None
 
 
 def test_variant_table_ranks_and_counts():
