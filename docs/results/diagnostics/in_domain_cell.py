@@ -1,0 +1,48 @@
+"""Diagnostics, not product paths: one reduced-size in-domain cell (1 epoch, the first 600
+adapt pairs, N = 1000) with one thing changed, to find what makes in-domain adaptation worse.
+
+    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --oracle-r0     # R0 = the rig's true R
+    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --lr 5e-5       # a tenth of the paper's lr
+    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --frozen-bn     # BatchNorm statistics kept
+
+Writes docs/results/diagnostics/<name>.json (baseline and adapted figures of the pair).
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+import adapter.adapt as A
+from adapter.checkpoint import load_checkpoint
+from adapter.evaluate import evaluate_pair, predict_split, true_rotation
+
+p = argparse.ArgumentParser()
+p.add_argument("--checkpoint", default="models/pretrained/detnet_light_indomain.pt")
+p.add_argument("--data", default="data/h1")
+p.add_argument("--cams", nargs=2, default=["top_left", "top_right"])
+p.add_argument("--oracle-r0", action="store_true")
+p.add_argument("--frozen-bn", action="store_true")
+p.add_argument("--lr", type=float, default=5e-4)
+a = p.parse_args()
+cams = tuple(a.cams)
+name = "-".join(cams) + ("_oracle_r0" if a.oracle_r0 else "") + ("_frozen_bn" if a.frozen_bn else "") + \
+    (f"_lr{a.lr:g}" if a.lr != 5e-4 else "")
+model, _ = load_checkpoint(a.checkpoint)
+before_p = predict_split(model, a.data, "test", cameras=list(cams))
+before = evaluate_pair(before_p[cams[0]], before_p[cams[1]])
+if a.oracle_r0:
+    r_true = true_rotation(before_p[cams[0]], before_p[cams[1]])
+    A.initial_rotation_from = lambda *args, **kw: torch.tensor(r_true, dtype=torch.float64)
+if a.frozen_bn:  # the student's BatchNorm layers normalise with the pre-trained statistics, never updated
+    torch.nn.BatchNorm2d.train = lambda self, mode=True: torch.nn.Module.train(self, False)
+cfg = A.AdaptConfig(checkpoint=a.checkpoint, data=a.data, cams=cams, out=f"runs/diagnostics/{name}",
+                    epochs=1, limit=600, lr=a.lr)
+summary = A.adapt(cfg)
+adapted, payload = load_checkpoint(summary["checkpoint"])
+after_p = predict_split(adapted, a.data, "test", cameras=list(cams))
+after = evaluate_pair(after_p[cams[0]], after_p[cams[1]], r_learned=payload["rotation"].numpy())
+out = Path("docs/results/diagnostics") / f"{name}.json"
+out.write_text(json.dumps({"pair": cams, "change": name, "baseline": before, "s2dhand": after}, indent=1) + "\n")
+print({k: (round(before[k], 1), round(after[k], 1)) for k in ("mono_m", "dual_m", "dual_m_true_r")})
