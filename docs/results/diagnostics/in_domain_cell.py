@@ -4,6 +4,8 @@ adapt pairs, N = 1000) with one thing changed, to find what makes in-domain adap
     .venv/bin/python docs/results/diagnostics/in_domain_cell.py --oracle-r0     # R0 = the rig's true R
     .venv/bin/python docs/results/diagnostics/in_domain_cell.py --lr 5e-5       # a tenth of the paper's lr
     .venv/bin/python docs/results/diagnostics/in_domain_cell.py --frozen-bn     # BatchNorm statistics kept
+    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --only heatmap  # one loss term (heatmap | 3d)
+    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --no-bone-norm  # L* in the teacher's own scale
 
 Writes docs/results/diagnostics/<name>.json (baseline and adapted figures of the pair).
 """
@@ -15,6 +17,7 @@ from pathlib import Path
 import torch
 
 import adapter.adapt as A
+import adapter.loss as L
 from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split, true_rotation
 
@@ -25,10 +28,14 @@ p.add_argument("--cams", nargs=2, default=["top_left", "top_right"])
 p.add_argument("--oracle-r0", action="store_true")
 p.add_argument("--frozen-bn", action="store_true")
 p.add_argument("--lr", type=float, default=5e-4)
+p.add_argument("--no-bone-norm", action="store_true",
+               help="location targets = pseudo-labels as they are, not divided by their own 0 -> 9 bone")
+p.add_argument("--only", choices=["heatmap", "3d"], help="train on that loss term alone")
 a = p.parse_args()
 cams = tuple(a.cams)
 name = "-".join(cams) + ("_oracle_r0" if a.oracle_r0 else "") + ("_frozen_bn" if a.frozen_bn else "") + \
-    (f"_lr{a.lr:g}" if a.lr != 5e-4 else "")
+    (f"_lr{a.lr:g}" if a.lr != 5e-4 else "") + (f"_only_{a.only}" if a.only else "") + \
+    ("_no_bone_norm" if a.no_bone_norm else "")
 model, _ = load_checkpoint(a.checkpoint)
 before_p = predict_split(model, a.data, "test", cameras=list(cams))
 before = evaluate_pair(before_p[cams[0]], before_p[cams[1]])
@@ -37,6 +44,12 @@ if a.oracle_r0:
     A.initial_rotation_from = lambda *args, **kw: torch.tensor(r_true, dtype=torch.float64)
 if a.frozen_bn:  # the student's BatchNorm layers normalise with the pre-trained statistics, never updated
     torch.nn.BatchNorm2d.train = lambda self, mode=True: torch.nn.Module.train(self, False)
+if a.only == "heatmap":  # the teacher's heatmaps only: no delta / location targets
+    L.WEIGHTS.update(delta=0.0, location=0.0)
+elif a.only == "3d":  # the pseudo-labels' delta / location targets only
+    L.WEIGHTS.update(heatmap=0.0)
+if a.no_bone_norm:  # make_targets looks the function up at call time
+    L.location_targets = lambda joints, root=0: joints - joints[:, root:root + 1]
 cfg = A.AdaptConfig(checkpoint=a.checkpoint, data=a.data, cams=cams, out=f"runs/diagnostics/{name}",
                     epochs=1, limit=600, lr=a.lr)
 summary = A.adapt(cfg)
