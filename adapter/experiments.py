@@ -82,9 +82,7 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
         summary = adapt(cfg, resume=True)
     except StaleStateError as exc:  # a work folder left by another model or config: start over
         print(f"starting afresh: {exc}")
-        for name in ("last.pt", "adapted.pt", "log.json"):
-            (Path(cfg.out) / name).unlink(missing_ok=True)
-        summary = adapt(cfg, resume=True)
+        summary = adapt(cfg)  # a fresh run writes over that folder's state and model
     if not summary["finished"]:
         raise KeyboardInterrupt("adaptation interrupted")
     adapted, payload = load_checkpoint(summary["checkpoint"])
@@ -184,6 +182,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reuse", nargs="*", type=Path, default=[], help="cell folders of other tables to copy from")
     a = p.parse_args(argv)
     settings = dict(s.split("=", 1) for s in a.pretrained)
+    for ck in settings.values():
+        if not Path(ck).is_file():
+            p.error(f"pre-trained checkpoint {ck} does not exist")
+    digests = {s: file_sha256(ck) for s, ck in settings.items()}  # once: what a reusable cell must match
     base = AdaptConfig(epochs=a.epochs, limit=a.limit, n_init=a.n_init, batch_size=a.batch_size)
     variants = {k: v for k, v in VARIANTS[a.table].items() if a.variants is None or k in a.variants}
     cells_dir = a.out / "cells"
@@ -207,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(base, checkpoint=ck, data=root, cams=cams, out=str(a.work / a.out.name / name),
                       **variants[variant])
         config = config_record(cfg)
-        found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config, file_sha256(ck))
+        found = find_reusable(a.reuse, setting, Path(root).name, pair_name(*cams), config, digests[setting])
         if found is not None:
             cell = {**json.loads(found.read_text()), "variant": variant, "reused_from": str(found)}
             path.write_text(json.dumps(cell, indent=2) + "\n")
