@@ -28,6 +28,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -36,7 +37,7 @@ from tqdm import tqdm
 from adapter import s2dhand
 from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
 from adapter.detnet import DetNet
-from adapter.loss import detnet_loss, make_targets
+from adapter.loss import cell_gaussians, detnet_loss, make_targets
 from adapter.pretrain import epoch_batches, stop_on_signal
 from handpose.geometry import rotation_angle
 
@@ -61,6 +62,7 @@ class AdaptConfig:
     use_rgr: bool = True
     rgr_iters: int = 20
     scale: str = "rms"  # view 2 -> view 1 scale before merging: rms | lsq | bone (s2dhand.relative_scale)
+    weight_3d: str = "teacher"  # where D* / L* count: teacher | peak | label (target_weights)
     bf16: bool = True
     seed: int = 0
     stop_after: int = 0  # end this invocation after N steps, resumable (0: never)
@@ -72,6 +74,16 @@ def config_record(cfg: AdaptConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg), default=str))
 
 
+# Settings added after runs were first recorded, with the behaviour every run had before.
+_BEFORE_ADDED = {"weight_3d": "teacher"}
+
+
+def stored_config(record: dict) -> dict:
+    """A stored config record, completed with the settings added since it was written (as
+    those runs behaved), so it compares equal to the same run's fresh record."""
+    return {**_BEFORE_ADDED, **record}
+
+
 class StaleStateError(ValueError):
     """A resumable state in --out that was made from another pre-trained model or config."""
 
@@ -81,7 +93,7 @@ def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Pat
     name, new bytes included) or different settings. Only the length (epochs, stop_after) may
     differ: a finished run can be extended."""
     free = ("epochs", "stop_after")
-    stored = {k: v for k, v in state.get("adapt_config", {}).items() if k not in free}
+    stored = {k: v for k, v in stored_config(state.get("adapt_config", {})).items() if k not in free}
     wanted = {k: v for k, v in config_record(cfg).items() if k not in free}
     if state.get("source_sha256") != source_sha256:
         raise StaleStateError(f"{path} was made from another pre-trained model than {cfg.checkpoint} "
@@ -134,13 +146,47 @@ def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> 
     return PairSet(torch.from_numpy(np.stack(im1)), torch.from_numpy(np.stack(im2)), np.asarray(frames))
 
 
+class TeacherView(NamedTuple):
+    """The teacher on one view: wrist-aligned scale-free joints (B, 21, 3), confidences
+    (B, 21), heatmaps (B, 21, S, S), heatmap peaks (B, 21, 2) in cells (col, row)."""
+
+    joints: torch.Tensor
+    confidence: torch.Tensor
+    heatmaps: torch.Tensor
+    peaks: torch.Tensor
+
+
 @torch.no_grad()
-def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Wrist-aligned scale-free joints (B, 21, 3), confidences (B, 21), heatmaps (B, 21, S, S)."""
+def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> TeacherView:
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         out = model(x.contiguous(memory_format=torch.channels_last))
     joints = out.joints.float()
-    return joints - joints[:, :1], out.confidence.float(), out.heatmaps.float()
+    return TeacherView(joints - joints[:, :1], out.confidence.float(), out.heatmaps.float(), out.peaks.float())
+
+
+WEIGHTS_3D = ("teacher", "peak", "label")
+
+
+def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Tensor | None:
+    """Where one view's delta / location targets count, (B, 21, S, S), or None for the
+    teacher's heatmaps (the paper's H*, `kind="teacher"`).
+
+    The paper weights D* and L* by the teacher's heatmap of the same view, so a joint counts
+    about as its confidence squared; but a joint the view is unsure of is exactly one whose
+    pseudo-label came from the other view and improved (measured in
+    docs/results/diagnostics/label_quality_by_confidence.py: in the top confidence quartile
+    the labels are no better than the teacher, in the bottom one 5 mm better). "peak" counts
+    every joint alike with a unit Gaussian at the teacher's peak, as pre-training counts every
+    labelled joint; "label" scales that Gaussian by max(conf own, conf other), the confidence
+    of the view a beta = inf label was taken from. Heatmap targets stay the teacher's."""
+    if kind == "teacher":
+        return None
+    unit = cell_gaussians(own.peaks)
+    if kind == "peak":
+        return unit
+    if kind == "label":
+        return unit * torch.maximum(own.confidence, other.confidence)[..., None, None]
+    raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
 
 
 @torch.no_grad()
@@ -150,8 +196,8 @@ def initial_rotation_from(model: DetNet, pairs: PairSet, n: int, bf16: bool, bat
     for start in range(0, min(n, len(pairs)), batch):
         idx = torch.arange(start, min(start + batch, n, len(pairs)))
         x1, x2 = pairs.batch(idx)
-        j1s.append(teacher_predict(model, x1, bf16)[0])
-        j2s.append(teacher_predict(model, x2, bf16)[0])
+        j1s.append(teacher_predict(model, x1, bf16).joints)
+        j2s.append(teacher_predict(model, x2, bf16).joints)
     return s2dhand.initial_rotation(torch.cat(j1s), torch.cat(j2s))
 
 
@@ -221,13 +267,15 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
             for step in bar:
                 x1, x2 = pairs.batch(batches[step])
                 # 1. teacher predicts both views
-                j1, c1, h1 = teacher_predict(teacher, x1, cfg.bf16)
-                j2, c2, h2 = teacher_predict(teacher, x2, cfg.bf16)
+                v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
+                (j1, c1), (j2, c2) = v1[:2], v2[:2]
                 # 2. pseudo-labels (ABM + RGR) with the current R
                 y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
                                                use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
                                                iters=cfg.rgr_iters, scale=cfg.scale)
-                targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([h1, h2]))
+                w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
+                targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
+                                       weight=None if w1 is None else torch.cat([w1, w2]))
                 # 3. student step on both views
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                     pred = student(torch.cat([x1, x2]).contiguous(memory_format=torch.channels_last))
@@ -312,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rgr-iters", type=int, default=d.rgr_iters)
     p.add_argument("--scale", choices=["rms", "lsq", "bone"], default=d.scale,
                    help="how view 2 is brought to view 1's scale before merging")
+    p.add_argument("--weight-3d", choices=WEIGHTS_3D, default=d.weight_3d,
+                   help="where the delta / location targets count (target_weights)")
     p.add_argument("--no-bf16", dest="bf16", action="store_false")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--stop-after", type=int, default=0)
@@ -320,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = AdaptConfig(checkpoint=a.checkpoint, data=a.data, split=a.split, cams=tuple(a.cams), out=a.out,
                       epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, n_init=a.n_init, limit=a.limit,
                       alpha=a.alpha, beta=a.beta, use_abm=a.use_abm, use_rgr=a.use_rgr,
-                      rgr_iters=a.rgr_iters, scale=a.scale, bf16=a.bf16, seed=a.seed, stop_after=a.stop_after)
+                      rgr_iters=a.rgr_iters, scale=a.scale, weight_3d=a.weight_3d, bf16=a.bf16, seed=a.seed,
+                      stop_after=a.stop_after)
     print("config:", json.dumps(asdict(cfg), default=str))
     return 0 if adapt(cfg, resume=a.resume)["finished"] else 130

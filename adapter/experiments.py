@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, StaleStateError, adapt, config_record
+from adapter.adapt import AdaptConfig, StaleStateError, adapt, config_record, stored_config
 from adapter.checkpoint import file_sha256, load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split
 
@@ -57,7 +57,7 @@ def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict, s
     """Whether a finished cell is the very adaptation asked for (its output folder aside):
     same cell, same settings and the same pre-trained bytes (a cell without a recorded hash
     is never reused: its model file may have been replaced since)."""
-    strip = lambda c: {k: v for k, v in c.items() if k != "out"}  # noqa: E731
+    strip = lambda c: {k: v for k, v in stored_config(c).items() if k != "out"}  # noqa: E731
     return (cell["setting"], cell["headset"], cell["pair"]) == (setting, headset, pair) and \
         strip(cell["config"]) == strip(config) and cell.get("source_sha256") == source_sha256
 

@@ -8,7 +8,9 @@ Loss, exactly as the reference sums it:
     100 * Σ_j ½·mean_{b,pixels}((H_j - H*_j)²) + 1 * ||(D - D*) ⊙ H*||_F / B
                                                + 10 * ||(L - L*) ⊙ H*||_F / B
 The heatmap term sums 21 per-joint halves, about 1050x the plain MSE over all joints; a
-plain 100x MSE is ten times too weak and stalls at the all-zero heatmap.
+plain 100x MSE is ten times too weak and stalls at the all-zero heatmap. The delta and
+location terms may be weighted by another map than H* (Targets.weight; adaptation's
+`weight_3d`), the heatmap term never is.
 """
 
 from __future__ import annotations
@@ -26,11 +28,14 @@ _EPS = 1e-8
 
 
 class Targets(NamedTuple):
-    """heatmaps (B, 21, S, S); delta (B, 21, 3); location (B, 21, 3) (not yet broadcast)."""
+    """heatmaps (B, 21, S, S); delta (B, 21, 3); location (B, 21, 3) (not yet broadcast);
+    weight (B, 21, S, S): where the delta / location terms are counted, None for H* itself
+    (the reference; adaptation may weight them otherwise, see adapter.adapt.target_weights)."""
 
     heatmaps: torch.Tensor
     delta: torch.Tensor
     location: torch.Tensor
+    weight: torch.Tensor | None = None
 
 
 class LossTerms(NamedTuple):
@@ -49,8 +54,12 @@ def gaussian_heatmaps(uv: torch.Tensor, size: int = HEATMAP_SIZE, input_size: in
     only the tail that falls inside (zero far away), as the reference does.
     """
     scale = input_size / size
-    cells = (uv + 0.5) / scale - 0.5
-    grid = torch.arange(size, device=uv.device, dtype=uv.dtype)
+    return cell_gaussians((uv + 0.5) / scale - 0.5, size, sigma)
+
+
+def cell_gaussians(cells: torch.Tensor, size: int = HEATMAP_SIZE, sigma: float = HEATMAP_SIGMA) -> torch.Tensor:
+    """Unnormalised Gaussians (peak 1) at points in heatmap cells (col, row). (B, J, 2) -> (B, J, S, S)."""
+    grid = torch.arange(size, device=cells.device, dtype=cells.dtype)
     dx = grid[None, None, None, :] - cells[..., 0, None, None]
     dy = grid[None, None, :, None] - cells[..., 1, None, None]
     return torch.exp(-(dx * dx + dy * dy) / (2.0 * sigma * sigma))
@@ -73,15 +82,16 @@ def location_targets(joints: torch.Tensor, root: int = ROOT) -> torch.Tensor:
 
 
 def make_targets(joints: torch.Tensor, uv: torch.Tensor | None = None,
-                 heatmaps: torch.Tensor | None = None, sigma: float = HEATMAP_SIGMA) -> Targets:
+                 heatmaps: torch.Tensor | None = None, sigma: float = HEATMAP_SIGMA,
+                 weight: torch.Tensor | None = None) -> Targets:
     """DetNet targets from 3D joints (B, 21, 3) (camera frame, any unit) and either the 2D
     points uv (B, 21, 2) in crop px or ready heatmaps (B, 21, S, S) (adaptation uses the
-    teacher's heatmaps)."""
+    teacher's heatmaps); weight (B, 21, S, S) for the delta / location terms, None: H*."""
     if heatmaps is None:
         if uv is None:
             raise ValueError("make_targets needs uv or heatmaps")
         heatmaps = gaussian_heatmaps(uv, sigma=sigma)
-    return Targets(heatmaps, bone_directions(joints), location_targets(joints))
+    return Targets(heatmaps, bone_directions(joints), location_targets(joints), weight)
 
 
 def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Tensor,
@@ -91,7 +101,7 @@ def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Ten
     h_star = targets.heatmaps
     # Σ_j ½ mean_{b,pixels}: mean over batch and pixels per joint, halved, summed over joints.
     hm = (0.5 * ((heatmaps - h_star) ** 2).mean(dim=(0, 2, 3))).sum()
-    weight = h_star[:, :, None]  # (B, 21, 1, S, S), broadcast over the 3 coordinates
+    weight = (h_star if targets.weight is None else targets.weight)[:, :, None]  # (B, 21, 1, S, S)
     dm = torch.linalg.vector_norm((delta - targets.delta[..., None, None]) * weight) / b
     lm = torch.linalg.vector_norm((location - targets.location[..., None, None]) * weight) / b
     total = WEIGHTS["heatmap"] * hm + WEIGHTS["delta"] * dm + WEIGHTS["location"] * lm

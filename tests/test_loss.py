@@ -62,3 +62,18 @@ def test_a_few_steps_lower_the_loss(rng):
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.8 * losses[0]
+
+
+def test_delta_and_location_terms_count_where_the_weight_says():
+    torch.manual_seed(0)
+    joints = torch.randn(2, 21, 3)
+    hm = torch.rand(2, 21, 32, 32)
+    zeros = torch.zeros(2, 21, 3, 32, 32)
+    reference = detnet_loss(hm, zeros, zeros, make_targets(joints, heatmaps=hm))
+    weight = torch.zeros(2, 21, 32, 32)
+    weight[:, 9, 4, 7] = 1.0  # one cell of one joint
+    weighted = detnet_loss(hm, zeros, zeros, make_targets(joints, heatmaps=hm, weight=weight))
+    assert weighted.heatmap == reference.heatmap  # the heatmap term does not see the weight
+    expected = torch.linalg.vector_norm(location_targets(joints)[:, 9]) / 2
+    torch.testing.assert_close(weighted.location, expected)
+    assert weighted.location < reference.location

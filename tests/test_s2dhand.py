@@ -286,3 +286,22 @@ def test_pseudo_labels_blend_and_ablation_switches(rng):
         torch.testing.assert_close(pseudo_labels(a, b, c1, c2, r, use_abm=False, use_rgr=False)[v], (a, b)[v])
     with pytest.raises(ValueError):
         pseudo_labels(a, b, c1, c2, r, alpha=1.5)
+
+
+def test_target_weights_follow_the_teachers_peaks():
+    from adapter.adapt import TeacherView, target_weights
+
+    torch.manual_seed(0)
+    peaks = torch.randint(0, 32, (3, 21, 2)).float()
+    conf_own, conf_other = torch.rand(3, 21), torch.rand(3, 21)
+    own = TeacherView(torch.randn(3, 21, 3), conf_own, torch.rand(3, 21, 32, 32), peaks)
+    other = TeacherView(torch.randn(3, 21, 3), conf_other, torch.rand(3, 21, 32, 32), peaks.flip(-1))
+    assert target_weights("teacher", own, other) is None  # the paper: the teacher's heatmaps
+    unit = target_weights("peak", own, other)
+    flat = unit.flatten(2).argmax(-1)
+    assert torch.equal(flat % 32, peaks[..., 0].long()) and torch.equal(flat // 32, peaks[..., 1].long())
+    torch.testing.assert_close(unit.amax(dim=(2, 3)), torch.ones(3, 21))
+    label = target_weights("label", own, other)
+    torch.testing.assert_close(label.amax(dim=(2, 3)), torch.maximum(conf_own, conf_other))
+    with pytest.raises(ValueError, match="weight_3d"):
+        target_weights("visibility", own, other)
