@@ -84,6 +84,23 @@ def test_adaptation_on_unlabeled_pairs_lowers_the_pseudo_label_loss(tiny_sets, t
     assert payload["n_pairs"] == 30 and len(payload["pairs_fingerprint"]) == 64
 
 
+def test_weight_3d_changes_where_the_3d_targets_count(tiny_sets, tiny_model, tmp_path):
+    from adapter.adapt import AdaptConfig, adapt, load_pairs
+
+    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    base = dict(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
+                epochs=1, batch_size=8, bf16=False, rgr_iters=3, stop_after=1)
+    first = {}
+    for kind in ("teacher", "peak"):
+        adapt(AdaptConfig(out=str(tmp_path / kind), weight_3d=kind, **base), pairs=pairs)
+        log = json.loads((tmp_path / kind / "log.json").read_text())
+        assert log["config"]["weight_3d"] == kind
+        first[kind] = log["steps"][0]
+    # same first teacher, pairs and labels: the heatmap term is equal, the weighted 3D term is not
+    assert first["peak"]["heatmap"] == pytest.approx(first["teacher"]["heatmap"], rel=1e-6)
+    assert first["peak"]["location"] != pytest.approx(first["teacher"]["location"], rel=0.05)
+
+
 def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     import torch
 
