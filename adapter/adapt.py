@@ -178,7 +178,8 @@ def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Ten
     the labels are no better than the teacher, in the bottom one 5 mm better). "peak" counts
     every joint alike with a unit Gaussian at the teacher's peak, as pre-training counts every
     labelled joint; "label" scales that Gaussian by max(conf own, conf other), the confidence
-    of the view a beta = inf label was taken from. Heatmap targets stay the teacher's."""
+    of the view a beta = inf label was taken from. Heatmap targets stay the teacher's.
+    Measured on one reduced in-domain cell, "peak" changed nothing (README, S2DHand)."""
     if kind == "teacher":
         return None
     unit = cell_gaussians(own.peaks)
@@ -214,6 +215,8 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: flo
 def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) -> dict:
     """Run the adaptation; returns the summary (also <out>/log.json). Writes the adapted model
     to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt."""
+    if cfg.weight_3d not in WEIGHTS_3D:  # before minutes of loading and initialisation
+        raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {cfg.weight_3d!r}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
@@ -268,7 +271,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 x1, x2 = pairs.batch(batches[step])
                 # 1. teacher predicts both views
                 v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
-                (j1, c1), (j2, c2) = v1[:2], v2[:2]
+                j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
                 # 2. pseudo-labels (ABM + RGR) with the current R
                 y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
                                                use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,

@@ -101,6 +101,19 @@ def test_weight_3d_changes_where_the_3d_targets_count(tiny_sets, tiny_model, tmp
     assert first["peak"]["location"] != pytest.approx(first["teacher"]["location"], rel=0.05)
 
 
+def test_a_state_from_before_a_setting_existed_resumes_as_it_ran(tmp_path):
+    from adapter.adapt import AdaptConfig, StaleStateError, adapt, check_resumable, config_record
+
+    old = {k: v for k, v in config_record(AdaptConfig()).items() if k != "weight_3d"}  # written before it existed
+    state = {"adapt_config": old, "source_sha256": "abc"}
+    check_resumable(state, AdaptConfig(), "abc", tmp_path / "last.pt")  # it ran as weight_3d="teacher"
+    with pytest.raises(StaleStateError, match="weight_3d"):
+        check_resumable(state, AdaptConfig(weight_3d="peak"), "abc", tmp_path / "last.pt")
+    with pytest.raises(ValueError, match="weight_3d must be one of"):  # refused before any work
+        adapt(AdaptConfig(weight_3d="visibility", out=str(tmp_path / "never")))
+    assert not (tmp_path / "never").exists()
+
+
 def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     import torch
 
