@@ -272,6 +272,9 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 # 1. teacher predicts both views
                 v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
                 j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
+                if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
+                    raise FloatingPointError(f"the teacher's predictions are not finite at epoch {epoch}, step "
+                                             f"{step}; {last} holds the last saved state")
                 # 2. pseudo-labels (ABM + RGR) with the current R
                 y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
                                                use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
@@ -285,13 +288,19 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets)
                 opt.zero_grad(set_to_none=True)
                 terms.total.backward()
-                opt.step()
-                # 4. teacher EMA; 5. R EMA on SO(3)
-                ema_update(teacher, student, cfg.teacher_momentum)
-                r = s2dhand.update_rotation(r, s2dhand.batch_rotation(j1.double(), j2.double()),
-                                            cfg.rotation_momentum).double()
+                # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
+                # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
+                finite = bool(torch.isfinite(terms.total)) and all(
+                    bool(torch.isfinite(q.grad).all()) for q in student.parameters() if q.grad is not None)
+                if finite:
+                    opt.step()
+                    # 4. teacher EMA; 5. R EMA on SO(3)
+                    ema_update(teacher, student, cfg.teacher_momentum)
+                    r = s2dhand.update_rotation(r, s2dhand.batch_rotation(j1.double(), j2.double()),
+                                                cfg.rotation_momentum).double()
                 shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
-                steps_log.append({"epoch": epoch, "step": step, "loss": float(terms.total.detach()),
+                steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
+                                  "loss": float(terms.total.detach()),
                                   "heatmap": float(terms.heatmap.detach()),
                                   "location": float(terms.location.detach()),
                                   "pseudo_shift_mm": shift,
@@ -308,10 +317,14 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
             if stopped:
                 break
             elapsed += time.perf_counter() - t0
-            ep = [s for s in steps_log if s["epoch"] == epoch]
+            ep = [s for s in steps_log if s["epoch"] == epoch and not s.get("skipped")]
+            if not ep:
+                raise FloatingPointError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
+                                         f"{last} holds the last saved state")
             history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
                             for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
-                            "r_drift_deg": ep[-1]["r_drift_deg"]})
+                            "r_drift_deg": ep[-1]["r_drift_deg"],
+                            "skipped_steps": sum(s["epoch"] == epoch and s.get("skipped", False) for s in steps_log)})
             save(epoch + 1, 0)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,

@@ -212,3 +212,30 @@ def test_study_writes_figures_and_tables(tiny_sets, tiny_model, tmp_path):
     for suffix in ("_fig6.png", "_fig7.png"):
         assert (tmp_path / f"study{suffix}").stat().st_size > 1000
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 2  # adapt and test, reused on a rerun
+
+
+def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_model, tmp_path, monkeypatch):
+    """One inf in the loss must not reach Adam, the teacher or R: the step is logged as skipped."""
+    import torch
+
+    import adapter.adapt as A
+    from adapter.checkpoint import load_checkpoint
+
+    pairs = A.load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    calls = {"n": 0}
+    plain = A.detnet_loss
+
+    def loss_with_one_inf(*args, **kw):
+        terms = plain(*args, **kw)
+        calls["n"] += 1
+        return terms._replace(total=terms.total * float("inf")) if calls["n"] == 2 else terms
+
+    monkeypatch.setattr(A, "detnet_loss", loss_with_one_inf)
+    summary = A.adapt(A.AdaptConfig(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"),
+                                    cams=("top_left", "bottom_left"), out=str(tmp_path / "run"), epochs=1,
+                                    batch_size=8, bf16=False, rgr_iters=3), pairs=pairs)
+    assert summary["finished"] and summary["history"][0]["skipped_steps"] == 1
+    assert np.isfinite(summary["history"][0]["loss"])
+    model, payload = load_checkpoint(summary["checkpoint"])
+    assert all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
+    assert np.isfinite(payload["rotation"].numpy()).all()
