@@ -290,8 +290,8 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                 terms.total.backward()
                 # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
                 # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
-                finite = bool(torch.isfinite(terms.total)) and all(
-                    bool(torch.isfinite(q.grad).all()) for q in student.parameters() if q.grad is not None)
+                grads = [q.grad for q in student.parameters() if q.grad is not None]
+                finite = bool(torch.isfinite(terms.total) & torch.isfinite(torch.nn.utils.get_total_norm(grads)))
                 if finite:
                     opt.step()
                     # 4. teacher EMA; 5. R EMA on SO(3)
@@ -317,14 +317,15 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
             if stopped:
                 break
             elapsed += time.perf_counter() - t0
-            ep = [s for s in steps_log if s["epoch"] == epoch and not s.get("skipped")]
+            epoch_steps = [s for s in steps_log if s["epoch"] == epoch]
+            ep = [s for s in epoch_steps if not s.get("skipped")]  # states from before skipping have no key
             if not ep:
                 raise FloatingPointError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
                                          f"{last} holds the last saved state")
             history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
                             for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
                             "r_drift_deg": ep[-1]["r_drift_deg"],
-                            "skipped_steps": sum(s["epoch"] == epoch and s.get("skipped", False) for s in steps_log)})
+                            "skipped_steps": len(epoch_steps) - len(ep)})
             save(epoch + 1, 0)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
