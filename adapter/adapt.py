@@ -67,6 +67,9 @@ class AdaptConfig:
     seed: int = 0
     stop_after: int = 0  # end this invocation after N steps, resumable (0: never)
 
+    def __post_init__(self) -> None:
+        check_weight_3d(self.weight_3d)  # refused when configured, before minutes of loading
+
 
 def config_record(cfg: AdaptConfig) -> dict:
     """The config as stored in checkpoints, logs and experiment cells (JSON types: tuples
@@ -167,6 +170,13 @@ def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> TeacherView:
 WEIGHTS_3D = ("teacher", "peak", "label")
 
 
+def check_weight_3d(kind: str) -> str:
+    """`kind` if it is one of WEIGHTS_3D, else a ValueError naming the choices."""
+    if kind not in WEIGHTS_3D:
+        raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
+    return kind
+
+
 def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Tensor | None:
     """Where one view's delta / location targets count, (B, 21, S, S), or None for the
     teacher's heatmaps (the paper's H*, `kind="teacher"`).
@@ -180,14 +190,18 @@ def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Ten
     labelled joint; "label" scales that Gaussian by max(conf own, conf other), the confidence
     of the view a beta = inf label was taken from. Heatmap targets stay the teacher's.
     Measured on one reduced in-domain cell, "peak" changed nothing (README, S2DHand)."""
-    if kind == "teacher":
+    if check_weight_3d(kind) == "teacher":
         return None
     unit = cell_gaussians(own.peaks)
     if kind == "peak":
         return unit
-    if kind == "label":
-        return unit * torch.maximum(own.confidence, other.confidence)[..., None, None]
-    raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
+    return unit * torch.maximum(own.confidence, other.confidence)[..., None, None]  # "label"
+
+
+def json_number(x: torch.Tensor) -> float | None:
+    """A scalar for the JSON log: None (null) where it is inf or NaN, which strict JSON lacks."""
+    v = float(x.detach())
+    return v if math.isfinite(v) else None
 
 
 @torch.no_grad()
@@ -215,8 +229,6 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: flo
 def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) -> dict:
     """Run the adaptation; returns the summary (also <out>/log.json). Writes the adapted model
     to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt."""
-    if cfg.weight_3d not in WEIGHTS_3D:  # before minutes of loading and initialisation
-        raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {cfg.weight_3d!r}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
@@ -300,13 +312,13 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                                                 cfg.rotation_momentum).double()
                 shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
                 steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
-                                  "loss": float(terms.total.detach()),
-                                  "heatmap": float(terms.heatmap.detach()),
-                                  "location": float(terms.location.detach()),
+                                  "loss": json_number(terms.total),
+                                  "heatmap": json_number(terms.heatmap),
+                                  "location": json_number(terms.location),
                                   "pseudo_shift_mm": shift,
                                   "view1_weight": float((c1 > c2).float().mean()),
                                   "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))})
-                bar.set_postfix(loss=f"{steps_log[-1]['loss']:.3f}", drift=f"{steps_log[-1]['r_drift_deg']:.2f}°")
+                bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}", drift=f"{steps_log[-1]['r_drift_deg']:.2f}°")
                 steps_run += 1
                 if flag["stop"] or steps_run == cfg.stop_after:
                     elapsed += time.perf_counter() - t0

@@ -236,6 +236,8 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
                                     batch_size=8, bf16=False, rgr_iters=3), pairs=pairs)
     assert summary["finished"] and summary["history"][0]["skipped_steps"] == 1
     assert np.isfinite(summary["history"][0]["loss"])
+    steps = json.loads((tmp_path / "run" / "log.json").read_text())["steps"]
+    assert [s["step"] for s in steps if s["skipped"]] == [1] and steps[1]["loss"] is None  # inf is logged as null
     model, payload = load_checkpoint(summary["checkpoint"])
     assert all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
     assert np.isfinite(payload["rotation"].numpy()).all()
