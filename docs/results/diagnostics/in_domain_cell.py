@@ -25,7 +25,8 @@ from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split, true_rotation
 
 p = argparse.ArgumentParser()
-p.add_argument("--checkpoint", default="models/pretrained/detnet_light_indomain.pt")
+DEFAULT_CHECKPOINT = "models/pretrained/detnet_light_indomain.pt"
+p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
 p.add_argument("--data", default="data/h1")
 p.add_argument("--cams", nargs=2, default=["top_left", "top_right"])
 p.add_argument("--oracle-r0", action="store_true")
@@ -43,7 +44,8 @@ p.add_argument("--fp32", action="store_true", help="no bf16 autocast (faster on 
 p.add_argument("--weight-3d", choices=A.WEIGHTS_3D, default="teacher", help="AdaptConfig.weight_3d")
 a = p.parse_args()
 cams = tuple(a.cams)
-name = "-".join(cams) + ("_oracle_r0" if a.oracle_r0 else "") + ("_frozen_bn" if a.frozen_bn else "") + \
+name = (f"{Path(a.checkpoint).stem}_" if a.checkpoint != DEFAULT_CHECKPOINT else "") + "-".join(cams) + \
+    ("_oracle_r0" if a.oracle_r0 else "") + ("_frozen_bn" if a.frozen_bn else "") + \
     (f"_lr{a.lr:g}" if a.lr != 5e-4 else "") + (f"_only_{a.only}" if a.only else "") + \
     ("_no_bone_norm" if a.no_bone_norm else "") + (f"_weight_{a.weight_3d}" if a.weight_3d != "teacher" else "") + \
     (f"_oracle{a.oracle_fraction:g}" if a.oracle_fraction is not None else "") + ("_fp32" if a.fp32 else "") + \
