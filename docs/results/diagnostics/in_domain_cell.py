@@ -70,9 +70,7 @@ if a.oracle_fraction is not None:  # scoring-only labels, read in the order load
         return plain_batch(self, index)
 
     A.PairSet.batch = batch
-    def unit_bone(j):  # wrist-aligned, 0 -> 9 bone of length 1
-        j = j - j[:, :1]
-        return j / (j[:, 9] - j[:, 0]).norm(dim=-1)[:, None, None]
+    unit_bone = L.location_targets  # wrist-aligned, 0 -> 9 bone of length 1 (bound before --no-bone-norm)
 
     def oracle_labels(j1, j2, *args, **kw):
         return tuple((1 - a.oracle_fraction) * unit_bone(j) + a.oracle_fraction * unit_bone(g[last_index["i"]])
