@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from adapter.paths import DEFAULT_CHECKPOINT, shared_dir
+from adapter.paths import DEFAULT_CHECKPOINT, STB_DIR
 from handpose.crop import crop_image, square_box
 from handpose.geometry import fuse, kabsch, rotation_angle
 from handpose.metrics import joint_errors
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from adapter.detnet import build_detnet
     from adapter.predict import predict_crops
 
-    stb = shared_dir() / "data" / "stb"
+    stb = STB_DIR
     images = []
     for name in ("BB_left_0.png", "BB_right_0.png"):
         image = cv2.imread(str(stb / name), cv2.IMREAD_COLOR)

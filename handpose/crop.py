@@ -97,3 +97,13 @@ def crop_image(image: np.ndarray, box: np.ndarray, size: int = INPUT_SIZE) -> tu
     crop = cv2.warpAffine(np.ascontiguousarray(image), affine, (size, size), flags=cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return crop, affine
+
+
+def full_image_box(height: int, width: int) -> np.ndarray:
+    """The box (x0, y0, x1, y1) px used when a caller gives none: the centred square of side
+    max(height, width), so the whole image is inside the crop (padded black, never
+    stretched). The service and the adapter's folder-of-pairs loader share this rule, so a
+    job adapts on the same crops that serving sees."""
+    side = float(max(height, width))
+    cx, cy = width / 2.0, height / 2.0
+    return np.array([cx - side / 2.0, cy - side / 2.0, cx + side / 2.0, cy + side / 2.0])

@@ -128,3 +128,15 @@ def test_fuse_maps_view2_into_view1_and_back(rng):
     np.testing.assert_allclose(f1, j1, atol=1e-9)
     f1, _ = fuse(j1, noisy2, r, np.zeros(21), np.zeros(21))  # no confidence: plain average
     np.testing.assert_allclose(f1, (j1 + noisy2 @ r) / 2, atol=1e-9)
+
+
+def test_full_image_box_is_the_centred_square_holding_the_whole_image():
+    from handpose.crop import crop_image, full_image_box
+
+    np.testing.assert_allclose(full_image_box(128, 128), [0, 0, 128, 128])
+    np.testing.assert_allclose(full_image_box(100, 200), [0, -50, 200, 150])
+    image = np.full((100, 200), 255, np.uint8)
+    crop, _ = crop_image(image, full_image_box(*image.shape))
+    assert crop.shape == (128, 128)
+    assert crop[64, 1] == 255 and crop[64, 126] == 255  # full width kept
+    assert crop[2, 64] == 0 and crop[125, 64] == 0      # padded above and below, not stretched

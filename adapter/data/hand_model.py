@@ -11,7 +11,7 @@ right-handed in this frame; a left hand is its mirror image (x -> -x), see `mirr
 Poses come from two sources, mixed by `sample_pose`:
 (a) forward kinematics of random joint angles inside anatomical limits (MCP flexion and
     abduction, PIP flexion with the DIP coupled to it, a 2-DOF thumb CMC plus MCP and IP);
-(b) the 1500 real articulations of STB B1Counting (`shared/data/stb`), retargeted onto the
+(b) the 1500 real articulations of STB B1Counting (`assets/stb`, copied from the development data), retargeted onto the
     subject's bone lengths (bone directions kept, lengths replaced).
 """
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.paths import shared_dir
+from adapter.paths import STB_DIR
 from handpose.geometry import axis_angle_to_matrix
 from handpose.skeleton import NUM_JOINTS, PARENTS
 
@@ -69,7 +69,7 @@ def _load_stb_cached(path: str) -> np.ndarray:
 
 def load_stb_poses(path: str | os.PathLike | None = None) -> np.ndarray:
     """The STB articulations as (F, 21, 3) mm right hands in the hand frame (cached)."""
-    path = Path(path) if path is not None else shared_dir() / "data" / "stb" / "B1Counting_BB.mat"
+    path = Path(path) if path is not None else STB_DIR / "B1Counting_BB.mat"
     return _load_stb_cached(str(path))
 
 
