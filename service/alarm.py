@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from handpose.geometry import kabsch, rotation_angle
-from handpose.rotation import robust_mean_rotation, sampson_distance
+from handpose.epipolar import epipolar_errors, translation_given_rotation
+from handpose.rotation import robust_mean_rotation
 
 
 @dataclass(frozen=True)
@@ -60,30 +61,6 @@ def request_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None = 
     wrist-aligned joints (21, 3) mm, weighted by the joints' joint confidence c1 * c2."""
     w = None if conf1 is None or conf2 is None else np.asarray(conf1) * np.asarray(conf2)
     return kabsch(j1, j2, w)
-
-
-def _bearings(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
-    h = np.concatenate([uv, np.ones((len(uv), 1))], -1) @ np.linalg.inv(k).T
-    return h / np.linalg.norm(h, axis=-1, keepdims=True)
-
-
-def translation_given_rotation(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.ndarray,
-                               r: np.ndarray) -> np.ndarray:
-    """Translation direction t (3,), unit, x2 = R @ x1 + t, from correspondences uv1, uv2
-    (P, 2) full-image px and the rotation R: b2 . (t x R b1) = t . (R b1 x b2) = 0, so t is
-    the least singular vector of the stacked cross products (sign: cheirality is not needed
-    for the epipolar error, which is even in t)."""
-    a = np.cross(_bearings(uv1, k1) @ np.asarray(r).T, _bearings(uv2, k2))
-    return np.linalg.svd(a, full_matrices=False)[2][-1]
-
-
-def epipolar_errors(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.ndarray,
-                    r: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Absolute Sampson distances (P,) px of correspondences uv1, uv2 (P, 2) full-image px
-    under x2 = R @ x1 + t with intrinsics k1, k2 (3, 3)."""
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    f = np.linalg.inv(k2).T @ tx @ np.asarray(r) @ np.linalg.inv(k1)
-    return np.abs(sampson_distance(f, np.asarray(uv1, float), np.asarray(uv2, float)))
 
 
 @dataclass(frozen=True)

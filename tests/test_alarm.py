@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from handpose.geometry import axis_angle_to_matrix, rotation_angle
-from service.alarm import AlarmConfig, LayoutAlarm, epipolar_errors, translation_given_rotation
+from handpose.epipolar import epipolar_errors, translation_given_rotation
+from service.alarm import AlarmConfig, LayoutAlarm
 
 K = np.array([[270.0, 0.0, 320.0], [0.0, 270.0, 240.0], [0.0, 0.0, 1.0]])
 
