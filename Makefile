@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench bundle clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.bench_detnet
+
+# The shipped bundle: the pre-trained light DetNet on the STB pair (rectified, R = identity).
+bundle: $(STAMP)
+	$(PY) -m adapter export --checkpoint models/pretrained/detnet_light.pt --layout stb \
+		--rotation identity --intrinsics stb --out models/bundles --force --default
 
 clean:
 	rm -rf $(VENV) .pytest_cache

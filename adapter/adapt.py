@@ -40,6 +40,7 @@ from adapter.detnet import DetNet
 from adapter.loss import cell_gaussians, detnet_loss, make_targets
 from adapter.pretrain import epoch_batches, stop_on_signal
 from handpose.geometry import rotation_angle
+from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
 
 @dataclass(frozen=True)
@@ -235,7 +236,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
     source_sha256 = file_sha256(cfg.checkpoint)
-    bone_mm = float(payload.get("reference_bone_mm", 80.0))
+    bone_mm = float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM))
     student.to(memory_format=torch.channels_last)  # 25% faster bf16 convolutions here
     teacher = copy.deepcopy(student).eval()
     student.train()

@@ -1,6 +1,7 @@
 """Run a torch DetNet on hand crops and turn its output into this project's public form:
 wrist-aligned joints in millimetres in the camera frame, confidences and 2D peaks in crop px.
-(The service does the same with ONNX Runtime; both go through handpose for the geometry.)"""
+The post-processing is handpose.pose's, the same the ONNX Runtime engine (service.engine)
+applies to the bundle's graph outputs."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ import torch
 
 from adapter.detnet import DetNet
 from handpose.crop import heatmap_to_crop, normalise_image
-from handpose.geometry import wrist_align
-from handpose.skeleton import mirror_joints, mirror_uv
+from handpose.pose import postprocess_view
+from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,7 @@ class ViewPrediction:
 
 @torch.no_grad()
 def predict_crops(model: DetNet, crops: np.ndarray, left: np.ndarray | bool = False,
-                  bone_mm: float = 80.0) -> ViewPrediction:
+                  bone_mm: float = DEFAULT_REFERENCE_BONE_MM) -> ViewPrediction:
     """crops (B, 128, 128[, 3]) uint8 RGB or gray. `left`: per crop (B,) or for all: a left
     hand is mirrored before the network and its output mirrored back (x negated)."""
     crops = np.asarray(crops)
@@ -36,9 +37,7 @@ def predict_crops(model: DetNet, crops: np.ndarray, left: np.ndarray | bool = Fa
     x[left] = x[left][..., ::-1].copy()
     model.eval()
     out = model(torch.from_numpy(np.ascontiguousarray(x)))
-    joints = wrist_align(out.joints.double().numpy()) * bone_mm
-    uv = heatmap_to_crop(out.peaks.double().numpy())
-    size = crops.shape[2]
-    joints[left] = mirror_joints(joints[left])
-    uv[left] = mirror_uv(uv[left], size)
-    return ViewPrediction(joints, out.confidence.double().numpy(), uv)
+    pose = postprocess_view(out.joints.double().numpy(), out.confidence.double().numpy(),
+                            heatmap_to_crop(out.peaks.double().numpy()), left, bone_mm,
+                            size=crops.shape[2])
+    return ViewPrediction(pose.joints, pose.confidence, pose.uv_crop)
