@@ -12,6 +12,8 @@ COMMANDS = {
     "experiments": ("adapter.experiments", "the paper's tables on the synthetic headsets, resumable"),
     "study": ("adapter.study", "Fig. 6 / Fig. 7: initial R against N, pseudo-label error with and without RGR"),
     "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
+    "worker": ("adapter.worker", "re-adaptation jobs: claim one from the job store, adapt, export, check"),
+    "check": ("adapter.check", "the label-free check of a re-adapted model against the R-reinitialised baseline"),
     "export": ("adapter.export", "a model bundle: DetNet + R as one dual-view ONNX graph, parity-checked"),
 }
 

@@ -28,7 +28,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -227,9 +227,12 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: flo
             t.copy_(s)
 
 
-def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) -> dict:
+def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None,
+          on_step: Callable[[dict], None] | None = None) -> dict:
     """Run the adaptation; returns the summary (also <out>/log.json). Writes the adapted model
-    to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt."""
+    to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt.
+    on_step: called after every step with its log entry plus steps_per_epoch and epochs (the
+    job worker records progress with it)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
@@ -319,6 +322,8 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
                                   "pseudo_shift_mm": shift,
                                   "view1_weight": float((c1 > c2).float().mean()),
                                   "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))})
+                if on_step is not None:
+                    on_step({**steps_log[-1], "steps_per_epoch": steps_per_epoch, "epochs": cfg.epochs})
                 bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}", drift=f"{steps_log[-1]['r_drift_deg']:.2f}°")
                 steps_run += 1
                 if flag["stop"] or steps_run == cfg.stop_after:

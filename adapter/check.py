@@ -79,7 +79,7 @@ def predict_views(model: DetNet, images1: torch.Tensor, images2: torch.Tensor, b
 def label_free_figures(v1: ViewPrediction, v2: ViewPrediction, r: np.ndarray,
                        uv_full: tuple[np.ndarray, np.ndarray] | None = None,
                        intrinsics: tuple[np.ndarray, np.ndarray] | None = None,
-                       min_joint_confidence: float = 0.2) -> dict[str, Any]:
+                       min_joint_confidence: float = 0.0) -> dict[str, Any]:
     """The check's measures for one model on N pairs: predictions v1, v2, its R (3, 3) with
     x2 = R @ x1; uv_full (N, 21, 2) px per view and intrinsics (K1, K2) for the epipolar one."""
     r = np.asarray(r, dtype=np.float64)
@@ -90,7 +90,7 @@ def label_free_figures(v1: ViewPrediction, v2: ViewPrediction, r: np.ndarray,
                "disagreement_deg": float(np.median(dis)), "disagreement_mean_deg": float(dis.mean()),
                "confidence": float((v1.confidence.mean() + v2.confidence.mean()) / 2.0), "epipolar_px": None}
     if uv_full is not None and intrinsics is not None:
-        ok = (v1.confidence >= min_joint_confidence) & (v2.confidence >= min_joint_confidence)
+        ok = (v1.confidence > min_joint_confidence) & (v2.confidence > min_joint_confidence)
         if ok.sum() >= 8:
             k1, k2 = intrinsics
             t = translation_given_rotation(uv_full[0][ok], uv_full[1][ok], k1, k2, r)
@@ -135,29 +135,35 @@ def read_crop_affines(root: str | Path, names: list[str]) -> tuple[np.ndarray, n
 
 
 def parse_intrinsics(spec: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """{"view1": {"K": 3x3, ...}, "view2": {...}} (the layout registration) -> (K1, K2)."""
+    """{"K1": 3x3, "K2": 3x3[, "image_size1": [w, h], ...]} (the bundle manifest's and the
+    layout registration's form) -> (K1, K2); None for None."""
     if not spec:
         return None
     try:
-        k = tuple(np.asarray(spec[v]["K"], dtype=np.float64).reshape(3, 3) for v in ("view1", "view2"))
+        k = tuple(np.asarray(spec[key], dtype=np.float64).reshape(3, 3) for key in ("K1", "K2"))
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"intrinsics need view1.K and view2.K as 3x3 lists ({exc})") from exc
+        raise ValueError(f"intrinsics need K1 and K2 as 3x3 lists ({exc})") from exc
     return k  # type: ignore[return-value]
 
 
 def run_check(new_checkpoint: str | Path, base_checkpoint: str | Path, images1: torch.Tensor,
               images2: torch.Tensor, affines: tuple[np.ndarray, np.ndarray] | None = None,
               intrinsics: tuple[np.ndarray, np.ndarray] | None = None,
-              base_rotation: np.ndarray | None = None, rule: CheckRule = CheckRule()) -> dict[str, Any]:
+              base_rotation: np.ndarray | None = None, active_rotation: np.ndarray | None = None,
+              rule: CheckRule = CheckRule()) -> dict[str, Any]:
     """The check on held-out uint8 crops (N, 3, S, S) per view. The baseline's R is
     `base_rotation`, else the new checkpoint's rotation0 (R re-initialised on the new pairs
-    from the active network: the adaptation's starting point). affines (N, 2, 3) per view.
+    from the active network: the adaptation's starting point). active_rotation: the active
+    bundle's own R (for the record; default the base checkpoint's, else identity).
+    affines (N, 2, 3) per view.
     Returns the figures: new, baseline, active_as_is, accepted, reasons, rule."""
     new_model, new_payload = load_checkpoint(new_checkpoint)
     base_model, base_payload = load_checkpoint(base_checkpoint)
     r_new = np.asarray(new_payload["rotation"], dtype=np.float64)
     r_base = np.asarray(base_rotation if base_rotation is not None else new_payload["rotation0"], dtype=np.float64)
-    r_active = np.asarray(base_payload.get("rotation", np.eye(3)), dtype=np.float64)
+    if active_rotation is None:
+        active_rotation = base_payload.get("rotation", np.eye(3))
+    r_active = np.asarray(active_rotation, dtype=np.float64)
 
     def figures(model, payload, rs):
         v1, v2 = predict_views(model, images1, images2, float(payload.get("reference_bone_mm", 80.0)))
@@ -178,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="folder of pairs of the new layout (view1/, view2/[, crops.json])")
     p.add_argument("--holdout-every", type=int, default=5,
                    help="check on every N-th pair (the ones the worker held out of adaptation); 1: all pairs")
-    p.add_argument("--intrinsics", help="JSON file {view1: {K}, view2: {K}} for the epipolar measure")
+    p.add_argument("--intrinsics", help="JSON file {K1, K2} (3x3 each) for the epipolar measure")
     p.add_argument("--out", help="write the figures here as JSON")
     a = p.parse_args(argv)
     from adapter.adapt import load_pairs
@@ -206,8 +212,8 @@ def write_pair_folder(root: str | Path, split: str, cams: tuple[str, str], out: 
                       limit: int = 0) -> dict[str, Any]:
     """A generated headset split's pairs as a plain folder of pairs (the upload format):
     out/view1/NAME.png, out/view2/NAME.png, out/crops.json (full -> crop affines), and the
-    cameras' intrinsics {view1: {K, image_size}, view2: {...}} returned (what a device
-    registers with PUT /v1/layout). Nothing else of the labels is written."""
+    cameras' intrinsics {K1, K2, image_size1, image_size2} returned (what a device registers
+    with PUT /v1/layout). Nothing else of the labels is written."""
     import shutil
 
     from adapter.data.datasets import PairDataset, read_meta
@@ -229,5 +235,5 @@ def write_pair_folder(root: str | Path, split: str, cams: tuple[str, str], out: 
     meta = read_meta(root)
     cams_spec = {c["name"]: c for c in meta["rig"]["cameras"]}
     r1, r2 = ds.pairs[0]
-    return {v: {"K": np.asarray(ann["K"][r], dtype=float).tolist(), "image_size": cams_spec[c]["image_size"]}
-            for v, r, c in (("view1", r1, cams[0]), ("view2", r2, cams[1]))}
+    return {"K1": np.asarray(ann["K"][r1], dtype=float).tolist(), "K2": np.asarray(ann["K"][r2], dtype=float).tolist(),
+            "image_size1": cams_spec[cams[0]]["image_size"], "image_size2": cams_spec[cams[1]]["image_size"]}

@@ -45,14 +45,14 @@ class AlarmConfig:
     threshold before the alarm is raised (one odd window is not a moved camera)."""
 
     window: int = 40
-    min_confidence: float = 0.3
+    min_confidence: float = 0.05
     threshold_deg: float = 8.0
     epipolar_ratio: float = 1.6
     epipolar_margin_px: float = 2.0
     confirm: int = 5
     noise_z: float = 4.5
     stride_3d: int = 4  # the robust window mean (~10 ms) is recomputed every stride_3d requests
-    min_joint_confidence: float = 0.2  # joints used by the 2D route
+    min_joint_confidence: float = 0.0  # joints used by the 2D route
 
 
 def request_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None = None,
@@ -127,7 +127,7 @@ class LayoutAlarm:
             return Observation(False, dis, None)
         self.counted += 1
         two_d = self.intrinsics is not None and uv1 is not None and uv2 is not None
-        joints = (conf1 >= cfg.min_joint_confidence) & (conf2 >= cfg.min_joint_confidence)
+        joints = (conf1 > cfg.min_joint_confidence) & (conf2 > cfg.min_joint_confidence)
         if len(self._ref_rot) < cfg.window:  # still building the reference window
             self._ref_rot.append(rot)
             if two_d and joints.sum() >= 6:

@@ -395,3 +395,48 @@ def _pid_alive(pid: int) -> bool:
         return stat.rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return True
+
+
+# The `adapt` command's options a job may set, with their checks (the service validates a
+# request with these before anything is stored; the worker passes them to AdaptConfig).
+def _int(lo: int):
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+def _num(lo: float, hi: float = float("inf"), open_lo: bool = False):
+    return lambda v: (isinstance(v, (int, float)) and not isinstance(v, bool)
+                      and (v > lo if open_lo else v >= lo) and v <= hi)
+
+
+SETTINGS = {
+    "epochs": _int(1), "limit": _int(0), "batch_size": _int(1), "n_init": _int(1), "lr": _num(0.0, 1.0, True),
+    "alpha": _num(0.0, 1.0), "beta": _num(0.0, float("inf"), True), "use_abm": lambda v: isinstance(v, bool),
+    "use_rgr": lambda v: isinstance(v, bool), "rgr_iters": _int(1), "scale": lambda v: v in ("rms", "lsq", "bone"),
+    "weight_3d": lambda v: v in ("teacher", "peak", "label"), "bf16": lambda v: isinstance(v, bool),
+    "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
+}
+
+
+class SettingsError(JobError):
+    code = "invalid_settings"
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+def validate_settings(settings: Any) -> dict[str, Any]:
+    """A job's adaptation settings (a JSON object of `adapt` options by name) checked;
+    SettingsError names the first bad key."""
+    if settings is None:
+        return {}
+    if not isinstance(settings, dict):
+        raise SettingsError("settings must be a JSON object of adapt options by name", "settings")
+    for key, value in settings.items():
+        if key not in SETTINGS:
+            raise SettingsError(f"unknown setting {key!r}; known: {', '.join(sorted(SETTINGS))}", "settings")
+        if key == "beta" and value == "inf":
+            continue
+        if not SETTINGS[key](value):
+            raise SettingsError(f"setting {key!r} has a bad value {value!r}", "settings")
+    return dict(settings)
