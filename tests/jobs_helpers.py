@@ -1,0 +1,54 @@
+"""Shared pieces of the jobs tests: a tiny folder of pairs of a second synthetic rig (rendered
+once per session), a job spec for it, and waiting on a job's state."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from adapter.paths import BUNDLES_DIR, REPO_ROOT
+from service.jobs import Job, JobStore
+
+# Tiny and fp32 (the bf16 default is emulated on CPUs without native bf16, 130-160 s a step).
+TINY = {"epochs": 1, "batch_size": 2, "limit": 4, "n_init": 4, "bf16": False, "rgr_iters": 5}
+
+
+def shipped_bundle() -> Path:
+    return BUNDLES_DIR / (BUNDLES_DIR / "DEFAULT").read_text().strip()
+
+
+def render_pairs(out: Path, frames: int = 20, rig: str = "headset2", seed: int = 3) -> tuple[Path, dict]:
+    """`frames` pairs (top_left, top_right) of rigs/<rig>.json as a folder of pairs with
+    crops.json; returns (folder, intrinsics {K1, K2, image_size1, image_size2})."""
+    from adapter.check import write_pair_folder
+    from adapter.data.rig import load_rig
+    from adapter.data.synth import Config, generate
+
+    root = out / f"{rig}_set"
+    generate(Config(domain="headset", out=root, seed=seed, rig=load_rig(REPO_ROOT / "rigs" / f"{rig}.json").spec,
+                    splits={"adapt": frames}, workers=1), progress=False)
+    pairs = out / f"{rig}_pairs"
+    intr = write_pair_folder(root, "adapt", ("top_left", "top_right"), pairs)
+    (out / f"{rig}_intrinsics.json").write_text(json.dumps(intr))
+    return pairs, intr
+
+
+def job_spec(data: Path, pairs: Path, layout: str = "headset2-top", settings: dict | None = None,
+             intrinsics: dict | None = None, job_dir: str = "j") -> dict:
+    base = shipped_bundle()
+    return {"layout": layout, "source": {"kind": "dataset", "name": pairs.name}, "pairs_dir": str(pairs),
+            "work_dir": str(data / "jobs" / job_dir), "base_bundle_id": base.name, "base_bundle_dir": str(base),
+            "bundles_dir": str(data / "bundles"), "settings": dict(TINY if settings is None else settings),
+            "intrinsics": intrinsics, "min_pairs": 8}
+
+
+def wait_for(store: JobStore, job_id: str, pred, timeout_s: float = 900.0, poll_s: float = 0.5) -> Job:
+    """Poll until pred(job) holds; AssertionError (with the job's events) on timeout."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        job = store.get(job_id)
+        if pred(job):
+            return job
+        time.sleep(poll_s)
+    raise AssertionError(f"job {job_id} stuck in {store.get(job_id).state}: {store.events(job_id)[-5:]}")
