@@ -1,0 +1,132 @@
+"""/v1/adaptations: start a re-adaptation job (an uploaded archive of pairs, the recently kept
+request pairs, or a data set under the data folder), follow it, cancel it. Admin token on
+every route. Thin: parse, call service.adaptation.Adaptations, map its refusals."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import JSONResponse, PlainTextResponse
+from starlette.concurrency import run_in_threadpool
+
+from service import jobs as J
+from service.adaptation import Adaptations, IntakeError
+from service.api.deps import require_admin
+from service.errors import ServiceError
+from service.schemas import ErrorBody
+
+router = APIRouter(prefix="/v1/adaptations", tags=["adaptations"], dependencies=[Depends(require_admin)])
+ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+
+
+def adaptations(request: Request) -> Adaptations:
+    return request.app.state.adaptations
+
+
+@contextmanager
+def domain_errors() -> Iterator[None]:
+    """The domain's refusals as the one error body."""
+    try:
+        yield
+    except IntakeError as exc:
+        raise ServiceError(exc.status, exc.code, exc.message, exc.field) from None
+    except J.JobNotFound as exc:
+        raise ServiceError(404, exc.code, str(exc)) from None
+    except J.TransitionError as exc:
+        raise ServiceError(409, exc.code, str(exc)) from None
+
+
+def _bool(value: Any, field: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.lower() in ("true", "1", "yes", "false", "0", "no"):
+        return value.lower() in ("true", "1", "yes")
+    raise ServiceError(422, "invalid_request", f"{field}: true or false", field)
+
+
+@router.post("", status_code=202, responses=ERRORS, summary="start a re-adaptation job",
+             description="multipart: `layout` (text), `pairs` (a .tar or .zip holding view1/ and view2/), `settings` "
+                         "(JSON text of adapt options, optional), `activate` (default true); or JSON: "
+                         '{"layout": ..., "source": "recent" | "dataset", "name": ..., "settings": {...}}. '
+                         "Answers 202 with the job; one live job per layout.")
+async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) -> JSONResponse:
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media == "application/json":
+        try:
+            body = await request.json()
+        except ValueError:
+            raise ServiceError(400, "invalid_json", "the body is not JSON") from None
+        if not isinstance(body, dict):
+            raise ServiceError(422, "invalid_request", "the body must be a JSON object")
+        kind = body.get("source")
+        if kind not in ("recent", "dataset"):
+            raise ServiceError(422, "invalid_source", "source: 'recent' or 'dataset' (an archive is sent as multipart)",
+                               "source")
+        source = {"kind": kind, **({"name": body.get("name")} if kind == "dataset" else {})}
+        with domain_errors():
+            job = await run_in_threadpool(svc.create, body.get("layout"), source, body.get("settings"), None,
+                                          _bool(body.get("activate", True), "activate"))
+        return JSONResponse(job.to_dict(), status_code=202)
+    if media != "multipart/form-data":
+        raise ServiceError(415, "unsupported_media_type", f"expected multipart/form-data or application/json, got {media or 'none'!r}")
+    form = await request.form(max_files=1, max_fields=16)
+    try:
+        upload = form.get("pairs")
+        if upload is None or isinstance(upload, str):
+            raise ServiceError(422, "field_missing", "pairs: the archive of pairs (a file field) is missing", "pairs")
+        raw = form.get("settings")
+        try:
+            settings = json.loads(raw) if isinstance(raw, str) and raw.strip() else {}
+        except ValueError:
+            raise ServiceError(422, "invalid_settings", "settings: not JSON text", "settings") from None
+        fd, name = tempfile.mkstemp(dir=svc.data_dir, prefix=".pairs-upload.")
+        path = Path(name)
+        try:
+            with os.fdopen(fd, "wb") as out:
+                while chunk := await upload.read(1 << 20):
+                    out.write(chunk)
+            with domain_errors():
+                job = await run_in_threadpool(svc.create, form.get("layout"), {"kind": "upload"}, settings, path,
+                                              _bool(form.get("activate", "true"), "activate"))
+        finally:
+            path.unlink(missing_ok=True)
+    finally:
+        await form.close()
+    return JSONResponse(job.to_dict(), status_code=202)
+
+
+@router.get("", summary="jobs, newest first")
+def list_jobs(limit: int = Query(50, ge=1, le=1000), layout: str | None = None,
+              svc: Adaptations = Depends(adaptations)) -> dict:
+    return {"jobs": [j.to_dict() for j in svc.store.list(limit=limit, layout=layout)]}
+
+
+@router.get("/{job_id}", responses=ERRORS, summary="one job: state, progress, bundle, check figures, error")
+def get_job(job_id: str, svc: Adaptations = Depends(adaptations)) -> dict:
+    with domain_errors():
+        return svc.store.get(job_id).to_dict()
+
+
+@router.get("/{job_id}/events", responses=ERRORS, summary="the job's event log (after a sequence number)")
+def job_events(job_id: str, after: int = Query(0, ge=0), svc: Adaptations = Depends(adaptations)) -> dict:
+    with domain_errors():
+        svc.store.get(job_id)
+        return {"events": svc.store.events(job_id, after=after)}
+
+
+@router.get("/{job_id}/logs", responses=ERRORS, response_class=PlainTextResponse, summary="the worker's output")
+def job_logs(job_id: str, tail: int = Query(200, ge=1, le=10000), svc: Adaptations = Depends(adaptations)) -> str:
+    with domain_errors():
+        return svc.runner.logs(svc.store.get(job_id), tail)
+
+
+@router.delete("/{job_id}", status_code=202, responses=ERRORS, summary="cancel a job (its worker is stopped)")
+def cancel_job(job_id: str, svc: Adaptations = Depends(adaptations)) -> dict:
+    with domain_errors():
+        return svc.cancel(job_id).to_dict()

@@ -1,0 +1,39 @@
+"""/v1/layout: the active camera layout (name, intrinsics) and the layout-change alarm."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Request
+
+from service.adaptation import Adaptations, IntakeError
+from service.api.deps import require_admin
+from service.errors import ServiceError
+from service.schemas import ErrorBody
+
+router = APIRouter(prefix="/v1/layout", tags=["layout"])
+ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 415, 422)}
+
+
+def adaptations(request: Request) -> Adaptations:
+    return request.app.state.adaptations
+
+
+@router.get("", summary="the registered layout and whether it looks changed (and since when)")
+def get_layout(svc: Adaptations = Depends(adaptations)) -> dict:
+    return {**svc.layout(), "alarm": svc.alarm_status()}
+
+
+@router.put("", responses=ERRORS, dependencies=[Depends(require_admin)],
+            summary="register the active layout's name and, where known, its intrinsics",
+            description='{"name": "rig2", "intrinsics": {"K1": 3x3, "K2": 3x3, "image_size1": [w, h], '
+                        '"image_size2": [w, h]} | null}; the alarm starts over.')
+async def put_layout(request: Request, svc: Adaptations = Depends(adaptations)) -> dict:
+    try:
+        body = await request.json()
+    except ValueError:
+        raise ServiceError(400, "invalid_json", "the body is not JSON") from None
+    if not isinstance(body, dict):
+        raise ServiceError(422, "invalid_request", "the body must be a JSON object")
+    try:
+        return {**svc.set_layout(body), "alarm": svc.alarm_status()}
+    except IntakeError as exc:
+        raise ServiceError(exc.status, exc.code, exc.message, exc.field) from None
