@@ -1,0 +1,61 @@
+"""Service settings (pydantic-settings, env prefix S2DHAND_), read once by the app factory.
+
+Every limit the service enforces lives here, so a deployment changes them without code:
+`S2DHAND_PORT=9000 S2DHAND_MAX_BATCH=8 python -m service`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+# The shipped bundles (models/bundles/<bundle_id>/), copied into a fresh data dir.
+SHIPPED_BUNDLES_DIR = REPO_ROOT / "models" / "bundles"
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Settings of one service process (one camera pair, one active bundle)."""
+
+    model_config = SettingsConfigDict(env_prefix="S2DHAND_", frozen=True, extra="ignore")
+
+    host: str = Field("127.0.0.1", description="address uvicorn binds")
+    port: int = Field(8000, ge=0, le=65535, description="port uvicorn binds (0: any free one)")
+    data_dir: Path = Field(Path("data/service"), description="bundle store and pointer files; a fresh one starts with the shipped bundle")
+    shipped_bundles_dir: Path = Field(SHIPPED_BUNDLES_DIR, description="where a fresh data dir's bundles come from")
+    admin_token: SecretStr | None = Field(None, description="bearer token of every change route; unset: those routes answer 403 admin_disabled")
+    log_level: str = "info"
+
+    # Micro-batching (service/batching.py).
+    max_batch: int = Field(16, ge=1, description="most pairs in one engine call")
+    max_wait_ms: float = Field(4.0, ge=0.0, description="longest a pair waits for others to join its batch")
+    max_queue: int = Field(64, ge=1, description="pairs waiting beyond this are refused with 503 and Retry-After")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503 answer")
+
+    # Input limits.
+    max_image_bytes: int = Field(8 * MiB, ge=1, description="largest encoded image")
+    max_image_pixels: int = Field(4096 * 4096, ge=1, description="largest decoded image (width x height)")
+    max_request_bytes: int = Field(40 * MiB, ge=1, description="largest pose request body (batch and base64 included)")
+    max_batch_pairs: int = Field(16, ge=1, description="most pairs in one /v1/pose/batch call")
+
+    # Bundle store (service/registry.py).
+    max_bundle_bytes: int = Field(256 * MiB, ge=1, description="largest uploaded bundle archive")
+    max_unpacked_bytes: int = Field(1024 * MiB, ge=1, description="largest unpacked bundle")
+    max_archive_members: int = Field(64, ge=1, description="most files in an uploaded archive")
+    keep_bundles: int = Field(5, ge=2, description="retention: bundles kept (the active and previous ones always are)")
+
+    # Streams: the next request's boxes from this one's 2D joints.
+    stream_margin: float = Field(1.5, gt=1.0, description="box side = margin x the 2D joints' larger extent")
+    stream_ttl_s: float = Field(10.0, gt=0.0, description="a stream unseen for this long is forgotten")
+    max_streams: int = Field(1024, ge=1, description="most streams remembered (least recent dropped)")
+
+    # Engine (ONNX Runtime) and shutdown.
+    intra_op_threads: int | None = Field(None, ge=1, description="ORT intra-op threads (unset: the engine's default)")
+    graceful_timeout_s: float = Field(30.0, gt=0.0, description="on SIGTERM, longest wait for requests in flight")
+
+    @property
+    def bundles_dir(self) -> Path:
+        return self.data_dir / "bundles"

@@ -1,0 +1,90 @@
+"""One error body for every 4xx/5xx answer: {"error": {"code", "message", "field"}}.
+
+Domain code raises ServiceError (or the engine's ImageError, the bundle's BundleError);
+install_handlers maps each to its status in one place, so routes never build error bodies.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from handpose.bundle import BundleError
+from service.engine import ImageError
+
+log = logging.getLogger("service")
+
+# The engine's image/box codes and their statuses (INTERFACES.md, service/engine.py).
+IMAGE_STATUS = {"image_undecodable": 400, "image_empty": 400, "image_too_large": 413,
+                "box_invalid": 422, "box_outside_image": 422}
+# Statuses Starlette raises by itself (unknown route, wrong method), with our codes.
+HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
+              405: "method_not_allowed", 406: "not_acceptable", 413: "payload_too_large",
+              415: "unsupported_media_type", 422: "invalid_request", 503: "unavailable"}
+
+
+class ServiceError(Exception):
+    """An answer other than 2xx: HTTP status, machine-readable code, one-line message, and
+    the request field it is about (None when it is about no one field)."""
+
+    def __init__(self, status: int, code: str, message: str, field: str | None = None,
+                 headers: dict[str, str] | None = None):
+        super().__init__(message)
+        self.status, self.code, self.message, self.field = status, code, message, field
+        self.headers = headers or {}
+
+
+def error_body(code: str, message: str, field: str | None = None) -> dict:
+    return {"error": {"code": code, "message": message, "field": field}}
+
+
+def error_response(status: int, code: str, message: str, field: str | None = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(error_body(code, message, field), status_code=status, headers=headers)
+
+
+def _field_of(loc: tuple | list) -> str | None:
+    """FastAPI's error location ('body', 'view1') / ('query', 'x') -> 'view1' / 'x'."""
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header", "form", "cookie")]
+    return ".".join(parts) or None
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Map every exception a request can raise to the one error body."""
+
+    @app.exception_handler(ServiceError)
+    async def _service(_: Request, exc: ServiceError) -> JSONResponse:
+        return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
+
+    @app.exception_handler(ImageError)
+    async def _image(_: Request, exc: ImageError) -> JSONResponse:
+        return error_response(IMAGE_STATUS.get(exc.code, 400), exc.code, str(exc), exc.field)
+
+    @app.exception_handler(BundleError)
+    async def _bundle(_: Request, exc: BundleError) -> JSONResponse:
+        return error_response(422, "bundle_invalid", str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0] if errors else {"loc": (), "msg": "invalid request", "type": ""}
+        field = _field_of(first.get("loc", ()))
+        code = "field_missing" if first.get("type") == "missing" else "invalid_request"
+        message = f"{field or 'request'}: {first.get('msg', 'invalid')}"
+        if code == "field_missing":
+            message = f"{field}: required field missing"
+        return error_response(422, code, message, field)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = HTTP_CODES.get(exc.status_code, "error")
+        return error_response(exc.status_code, code, str(exc.detail), None, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _crash(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(500, "internal", f"internal error ({type(exc).__name__}); see the service log")
