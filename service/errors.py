@@ -15,12 +15,16 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from handpose.bundle import BundleError
 from service.engine import ImageError
+from service.registry import RegistryError
 
 log = logging.getLogger("service")
 
 # The engine's image/box codes and their statuses (INTERFACES.md, service/engine.py).
 IMAGE_STATUS = {"image_undecodable": 400, "image_empty": 400, "image_too_large": 413,
                 "box_invalid": 422, "box_outside_image": 422}
+# The registry's refusals and their statuses.
+REGISTRY_STATUS = {"bundle_not_found": 404, "bundle_exists": 409, "bundle_active": 409, "no_previous_bundle": 409,
+                   "archive_invalid": 400, "archive_unsafe": 400, "archive_too_large": 413, "bundle_invalid": 422}
 # Statuses Starlette raises by itself (unknown route, wrong method), with our codes.
 HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
               405: "method_not_allowed", 406: "not_acceptable", 413: "payload_too_large",
@@ -63,6 +67,10 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ImageError)
     async def _image(_: Request, exc: ImageError) -> JSONResponse:
         return error_response(IMAGE_STATUS.get(exc.code, 400), exc.code, str(exc), exc.field)
+
+    @app.exception_handler(RegistryError)
+    async def _registry(_: Request, exc: RegistryError) -> JSONResponse:
+        return error_response(REGISTRY_STATUS.get(exc.code, 400), exc.code, exc.message)
 
     @app.exception_handler(BundleError)
     async def _bundle(_: Request, exc: BundleError) -> JSONResponse:

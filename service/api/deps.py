@@ -1,0 +1,57 @@
+"""Dependencies shared by the routes: the app's parts (from app.state, set by the factory),
+the admin check, and content-type checks that run before the body is parsed."""
+
+from __future__ import annotations
+
+import hmac
+
+from fastapi import Request
+
+from service.config import Settings
+from service.errors import ServiceError
+from service.pose import PoseService
+from service.registry import Registry
+
+
+def settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def registry(request: Request) -> Registry:
+    return request.app.state.registry
+
+
+def pose_service(request: Request) -> PoseService:
+    return request.app.state.pose
+
+
+def require_admin(request: Request) -> None:
+    """Every change needs `Authorization: Bearer <S2DHAND_ADMIN_TOKEN>`; with no token set the
+    change routes are closed (403 admin_disabled), never open."""
+    token = request.app.state.settings.admin_token
+    if token is None or not token.get_secret_value():
+        raise ServiceError(403, "admin_disabled", "change routes are disabled: the service has no S2DHAND_ADMIN_TOKEN")
+    header = request.headers.get("authorization", "")
+    scheme, _, given = header.partition(" ")
+    if scheme.lower() != "bearer" or not given.strip():
+        raise ServiceError(401, "unauthorized", "this route needs 'Authorization: Bearer <admin token>'",
+                           headers={"WWW-Authenticate": "Bearer"})
+    # Constant time: the comparison must not tell an attacker how much of the token matched.
+    if not hmac.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
+        raise ServiceError(403, "forbidden", "wrong admin token")
+
+
+def _media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+def require_multipart(request: Request) -> None:
+    if _media_type(request) != "multipart/form-data":
+        raise ServiceError(415, "unsupported_media_type",
+                           f"expected multipart/form-data (files view1, view2), got {_media_type(request) or 'none'!r}")
+
+
+def require_json(request: Request) -> None:
+    if _media_type(request) != "application/json":
+        raise ServiceError(415, "unsupported_media_type",
+                           f"expected application/json, got {_media_type(request) or 'none'!r}")

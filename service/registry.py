@@ -1,0 +1,361 @@
+"""The bundle store on disk and the engine it makes active.
+
+Data dir layout:
+    bundles/<bundle_id>/   one verified bundle each (model.onnx, manifest.json, ...)
+    active.json            {"active": id, "previous": id | null}: replaced atomically, the one
+                           source of truth for what serves (previous: the rollback target)
+    index.json             {id: {"added", "manifest_sha256"}}: when each arrived (retention
+                           keeps the last N) and the manifest's own hash
+    tmp/                   uploads being checked; never served from
+A fresh data dir is seeded with the shipped bundles (models/bundles/). A new engine is loaded
+(which verifies every hash) and warmed before it takes traffic; requests hold the engine they
+started on, so a swap never moves one mid-flight.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import os
+import re
+import shutil
+import tarfile
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from handpose.bundle import MANIFEST, BundleError, Manifest, manifest_sha256, read_check, read_manifest, verify_bundle
+from service.engine import Engine, EngineOptions
+
+log = logging.getLogger("service.registry")
+
+POINTER = "active.json"
+INDEX = "index.json"
+DEFAULT = "DEFAULT"  # optional file in the shipped bundles folder naming the default id
+BUNDLE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+CHUNK = 1 << 20
+
+
+class RegistryError(Exception):
+    """A refused bundle operation; `code` is machine-readable (errors.REGISTRY_STATUS)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
+@dataclass(frozen=True)
+class Pointer:
+    active: str | None
+    previous: str | None
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One stored bundle: its manifest, its folder, when it arrived, the manifest's hash."""
+
+    bundle_id: str
+    path: Path
+    manifest: Manifest
+    added: str
+    manifest_sha256: str
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def atomic_write_json(path: Path, payload: dict) -> None:
+    """Write JSON so that a reader sees the old file or the new one, never a torn one."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def check_bundle_id(bundle_id: str) -> str:
+    if not BUNDLE_ID.match(bundle_id or ""):
+        raise RegistryError("bundle_not_found", f"no bundle {bundle_id!r} (ids are letters, digits, '.', '_', '-')")
+    return bundle_id
+
+
+def extract_archive(archive: Path, dest: Path, max_unpacked: int, max_members: int) -> None:
+    """Unpack a bundle .tar.gz into the empty folder `dest`, refusing anything that could write
+    outside it: absolute names, '..', links, devices, more than `max_members` entries or
+    `max_unpacked` bytes (counted as written, not as the headers claim). One top-level folder
+    (as GET .../archive makes) is stripped."""
+    try:
+        tar = tarfile.open(archive, mode="r:gz")
+    except (tarfile.TarError, OSError, EOFError) as exc:
+        raise RegistryError("archive_invalid", f"upload is not a gzip-compressed tar archive ({exc})") from exc
+    with tar:
+        try:
+            members = []
+            for member in tar:
+                if len(members) >= max_members:
+                    raise RegistryError("archive_invalid", f"archive has more than {max_members} entries")
+                members.append(member)
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            raise RegistryError("archive_invalid", f"archive is corrupt ({exc})") from exc
+        names: list[tuple[tarfile.TarInfo, PurePosixPath]] = []
+        for member in members:
+            name = member.name
+            path = PurePosixPath(name)
+            if name.startswith(("/", "\\")) or path.is_absolute() or re.match(r"^[A-Za-z]:", name):
+                raise RegistryError("archive_unsafe", f"archive entry {name!r} is an absolute path")
+            if ".." in path.parts or "\\" in name:
+                raise RegistryError("archive_unsafe", f"archive entry {name!r} leaves its folder ('..')")
+            if member.issym() or member.islnk():
+                raise RegistryError("archive_unsafe", f"archive entry {name!r} is a link")
+            if not (member.isfile() or member.isdir()):
+                raise RegistryError("archive_unsafe", f"archive entry {name!r} is not a file or folder")
+            parts = tuple(p for p in path.parts if p not in ("", "."))
+            if parts:
+                names.append((member, PurePosixPath(*parts)))
+        tops = {p.parts[0] for _, p in names}
+        strip = len(tops) == 1 and not any(len(p.parts) == 1 and m.isfile() for m, p in names)
+        written, seen = 0, set()
+        for member, path in names:
+            rel = PurePosixPath(*path.parts[1:]) if strip else path
+            if not rel.parts:
+                continue
+            target = dest.joinpath(*rel.parts)
+            if dest.resolve() not in target.resolve().parents:
+                raise RegistryError("archive_unsafe", f"archive entry {member.name!r} leaves its folder")
+            if member.isdir():
+                target.mkdir(parents=True, exist_ok=True)
+                continue
+            if rel in seen:
+                raise RegistryError("archive_invalid", f"archive entry {member.name!r} appears twice")
+            seen.add(rel)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                src = tar.extractfile(member)
+                with src, open(target, "wb") as out:
+                    while chunk := src.read(CHUNK):
+                        written += len(chunk)
+                        if written > max_unpacked:
+                            raise RegistryError("archive_too_large", f"archive unpacks to more than {max_unpacked} bytes")
+                        out.write(chunk)
+            except (tarfile.TarError, OSError, EOFError) as exc:
+                raise RegistryError("archive_invalid", f"archive is corrupt at {member.name!r} ({exc})") from exc
+
+
+def write_archive(bundle_dir: Path, out: Path) -> None:
+    """The bundle folder as a .tar.gz with one top folder named by its id (regular files only)."""
+    with tarfile.open(out, mode="w:gz") as tar:
+        for path in sorted(p for p in bundle_dir.rglob("*") if p.is_file() and not p.is_symlink()):
+            info = tar.gettarinfo(str(path), arcname=f"{bundle_dir.name}/{path.relative_to(bundle_dir).as_posix()}")
+            info.uid = info.gid = 0
+            info.uname = info.gname = ""
+            with open(path, "rb") as f:
+                tar.addfile(info, f)
+
+
+class Registry:
+    """Bundles in `data_dir`, the active one loaded as `engine`. Changes are serialised by a
+    lock and block (load, verify, copy): call them from a worker thread, not the event loop."""
+
+    def __init__(self, data_dir: Path, shipped_dir: Path | None = None, keep: int = 5,
+                 engine_options: EngineOptions | None = None, max_unpacked_bytes: int = 1 << 30,
+                 max_archive_members: int = 64):
+        self.data_dir, self.shipped_dir, self.keep = Path(data_dir), shipped_dir, keep
+        self.engine_options = engine_options
+        self.max_unpacked_bytes, self.max_archive_members = max_unpacked_bytes, max_archive_members
+        self.bundles_dir, self.tmp_dir = self.data_dir / "bundles", self.data_dir / "tmp"
+        self.engine: Engine | None = None  # read without the lock: a reference swap is atomic
+        self.on_activate = None  # callable(bundle_id | None), e.g. the metrics' active gauge
+        self._lock = threading.RLock()
+
+    # ----- opening ---------------------------------------------------------------------
+    def open(self) -> None:
+        """Create the layout, seed a fresh store with the shipped bundles, and load the active
+        bundle (or the newest one when no pointer exists). A bundle that fails to load leaves
+        the service unready (503 no_active_bundle) rather than serving something else silently."""
+        with self._lock:
+            self.bundles_dir.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(self.tmp_dir, ignore_errors=True)  # half-done uploads of a past run
+            self.tmp_dir.mkdir(parents=True, exist_ok=True)
+            fresh = not (self.data_dir / POINTER).exists() and not any(self.bundles_dir.iterdir())
+            default = self._seed() if fresh else None
+            self._reindex()
+            pointer = self.pointer()
+            target = pointer.active or default or self._newest()
+            if target is None:
+                log.warning("no bundle in %s: not ready until one is uploaded and activated", self.bundles_dir)
+                return
+            try:
+                self._load_active(target, previous=pointer.previous if pointer.active else None)
+            except (BundleError, RegistryError, OSError) as exc:
+                log.error("active bundle %s does not load (%s): not ready", target, exc)
+
+    def _seed(self) -> str | None:
+        shipped = self.shipped_dir
+        if shipped is None or not shipped.is_dir():
+            return None
+        found = sorted(p for p in shipped.iterdir() if (p / MANIFEST).is_file())
+        for src in found:
+            shutil.copytree(src, self.bundles_dir / src.name)
+            log.info("seeded %s with the shipped bundle %s", self.bundles_dir, src.name)
+        default_file = shipped / DEFAULT
+        if default_file.is_file():
+            return default_file.read_text().strip()
+        return found[-1].name if len(found) == 1 else None
+
+    def _reindex(self) -> None:
+        index = self._index()
+        changed = False
+        for path in sorted(self.bundles_dir.iterdir()):
+            if path.is_dir() and path.name not in index and (path / MANIFEST).is_file():
+                index[path.name] = {"added": _now(), "manifest_sha256": manifest_sha256(path)}
+                changed = True
+        for gone in [k for k in index if not (self.bundles_dir / k).is_dir()]:
+            del index[gone]
+            changed = True
+        if changed:
+            atomic_write_json(self.data_dir / INDEX, index)
+
+    def _index(self) -> dict:
+        path = self.data_dir / INDEX
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def _newest(self) -> str | None:
+        index = self._index()
+        return max(index, key=lambda k: index[k]["added"]) if index else None
+
+    # ----- reading ---------------------------------------------------------------------
+    def pointer(self) -> Pointer:
+        path = self.data_dir / POINTER
+        if not path.is_file():
+            return Pointer(None, None)
+        data = json.loads(path.read_text())
+        return Pointer(data.get("active"), data.get("previous"))
+
+    def ids(self) -> list[str]:
+        """Stored bundle ids, oldest arrival first."""
+        index = self._index()
+        return sorted(index, key=lambda k: (index[k]["added"], k))
+
+    def entry(self, bundle_id: str) -> Entry:
+        check_bundle_id(bundle_id)
+        path = self.bundles_dir / bundle_id
+        record = self._index().get(bundle_id)
+        if record is None or not path.is_dir():
+            raise RegistryError("bundle_not_found", f"no bundle {bundle_id!r} in the store")
+        return Entry(bundle_id, path, read_manifest(path), record["added"], record["manifest_sha256"])
+
+    def check(self, bundle_id: str) -> dict | None:
+        return read_check(self.entry(bundle_id).path)
+
+    def archive(self, bundle_id: str) -> Path:
+        """A fresh .tar.gz of the bundle under tmp/ (the caller deletes it after sending)."""
+        entry = self.entry(bundle_id)
+        fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix=f"{bundle_id}.", suffix=".tar.gz")
+        os.close(fd)
+        write_archive(entry.path, Path(name))
+        return Path(name)
+
+    # ----- changing --------------------------------------------------------------------
+    def add_archive(self, archive: Path) -> Entry:
+        """Unpack an uploaded archive safely, verify it (schema and every hash) and store it.
+        A bundle that fails is refused and nothing stored changes."""
+        work = Path(tempfile.mkdtemp(dir=self.tmp_dir, prefix="upload."))
+        try:
+            unpacked = work / "bundle"
+            unpacked.mkdir()
+            extract_archive(archive, unpacked, self.max_unpacked_bytes, self.max_archive_members)
+            if not (unpacked / MANIFEST).is_file():
+                raise RegistryError("bundle_invalid", f"archive has no {MANIFEST} (a bundle folder holds it at its top)")
+            manifest = verify_bundle(unpacked)
+            bundle_id = manifest.bundle_id
+            if not BUNDLE_ID.match(bundle_id):
+                raise RegistryError("bundle_invalid", f"{MANIFEST}: bundle_id {bundle_id!r} is not a safe folder name")
+            with self._lock:
+                target = self.bundles_dir / bundle_id
+                if target.exists():
+                    raise RegistryError("bundle_exists", f"bundle {bundle_id!r} is already stored (delete it first)")
+                os.rename(unpacked, target)
+                index = self._index()
+                index[bundle_id] = {"added": _now(), "manifest_sha256": manifest_sha256(target)}
+                atomic_write_json(self.data_dir / INDEX, index)
+                self._prune(keep_also={bundle_id})
+                return self.entry(bundle_id)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+
+    def activate(self, bundle_id: str) -> Pointer:
+        """Load (verifying every hash) and warm the bundle, then make it serve; the one it
+        replaces becomes the rollback target."""
+        with self._lock:
+            self.entry(bundle_id)
+            current = self.pointer().active
+            if bundle_id == current and self.engine is not None:
+                return self.pointer()
+            self._load_active(bundle_id, previous=current)
+            self._prune()
+            return self.pointer()
+
+    def rollback(self) -> Pointer:
+        """Serve the previous bundle again (the current one becomes previous)."""
+        with self._lock:
+            pointer = self.pointer()
+            if pointer.previous is None or not (self.bundles_dir / pointer.previous).is_dir():
+                raise RegistryError("no_previous_bundle", "there is no previous bundle to roll back to")
+            self._load_active(pointer.previous, previous=pointer.active)
+            return self.pointer()
+
+    def delete(self, bundle_id: str) -> None:
+        """Remove a stored bundle; never the active one."""
+        with self._lock:
+            self.entry(bundle_id)
+            pointer = self.pointer()
+            if bundle_id == pointer.active:
+                raise RegistryError("bundle_active", f"bundle {bundle_id!r} is active; activate another first")
+            self._remove(bundle_id)
+            if bundle_id == pointer.previous:
+                atomic_write_json(self.data_dir / POINTER, {"active": pointer.active, "previous": None})
+
+    def _remove(self, bundle_id: str) -> None:
+        index = self._index()
+        index.pop(bundle_id, None)
+        atomic_write_json(self.data_dir / INDEX, index)
+        # Rename first so a crash mid-delete never leaves a half bundle under its own name.
+        doomed = self.tmp_dir / f"delete.{bundle_id}.{os.getpid()}"
+        os.rename(self.bundles_dir / bundle_id, doomed)
+        shutil.rmtree(doomed, ignore_errors=True)
+
+    def _prune(self, keep_also: set[str] = frozenset()) -> None:
+        """Retention: keep the last `keep` arrivals, the active and the previous always."""
+        pointer = self.pointer()
+        protected = {pointer.active, pointer.previous, *keep_also}
+        ids = self.ids()
+        for bundle_id in ids:
+            if len(self.ids()) <= self.keep:
+                break
+            if bundle_id not in protected:
+                log.info("retention: removing bundle %s (keeping the last %d)", bundle_id, self.keep)
+                self._remove(bundle_id)
+
+    def _load_active(self, bundle_id: str, previous: str | None) -> None:
+        entry = self.entry(bundle_id)
+        engine = Engine.load(entry.path, self.engine_options)
+        engine.warmup()
+        # Pointer first: if the process dies now, it restarts on the bundle it was told to serve.
+        atomic_write_json(self.data_dir / POINTER, {"active": bundle_id, "previous": previous})
+        self.engine = engine
+        log.info("active bundle: %s (previous: %s)", bundle_id, previous)
+        if self.on_activate is not None:
+            self.on_activate(bundle_id)

@@ -1,0 +1,54 @@
+"""Streams: a client sending consecutive frames names a stream; a request of it without
+boxes takes its boxes from the previous answer's 2D joints, grown by a margin (as MediaPipe
+tracks between detections), so full frames need no hand detector after the first box."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+
+from handpose.crop import square_box
+
+
+def box_overlaps_image(box: np.ndarray, height: int, width: int) -> bool:
+    """True when the box (x0, y0, x1, y1) px shares some area with the image."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    return min(x1, width) > max(x0, 0.0) and min(y1, height) > max(y0, 0.0)
+
+
+class StreamTracker:
+    """Boxes per stream id, least recently used dropped past `max_streams`, forgotten after
+    `ttl_s` unseen. Thread-safe (answers are recorded from request handlers)."""
+
+    def __init__(self, margin: float = 1.5, ttl_s: float = 10.0, max_streams: int = 1024):
+        self.margin, self.ttl_s, self.max_streams = margin, ttl_s, max_streams
+        self._boxes: collections.OrderedDict[str, tuple[float, np.ndarray, np.ndarray]] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def boxes(self, stream: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The boxes (view 1, view 2) for the stream's next request, or None."""
+        with self._lock:
+            entry = self._boxes.get(stream)
+            if entry is None:
+                return None
+            if time.monotonic() - entry[0] > self.ttl_s:
+                del self._boxes[stream]
+                return None
+            return entry[1].copy(), entry[2].copy()
+
+    def record(self, stream: str, uv1: np.ndarray, uv2: np.ndarray,
+               shape1: tuple[int, int], shape2: tuple[int, int]) -> None:
+        """Keep boxes from this answer's 2D joints (21, 2) px per view; a box that left its
+        image (hand gone) forgets the stream, so the next request falls back to its own rule."""
+        box1, box2 = square_box(uv1, self.margin), square_box(uv2, self.margin)
+        with self._lock:
+            if not (box_overlaps_image(box1, *shape1) and box_overlaps_image(box2, *shape2)):
+                self._boxes.pop(stream, None)
+                return
+            self._boxes[stream] = (time.monotonic(), box1, box2)
+            self._boxes.move_to_end(stream)
+            while len(self._boxes) > self.max_streams:
+                self._boxes.popitem(last=False)
