@@ -13,3 +13,6 @@ def random_hand(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     pts = rng.normal(scale=40.0, size=shape)
     pts[..., 0, :] = 0.0
     return pts
+
+
+from service_harness import service_server  # noqa: E402,F401  the service tests' real server (session)
