@@ -279,7 +279,11 @@ class Registry:
             extract_archive(archive, unpacked, self.max_unpacked_bytes, self.max_archive_members)
             if not (unpacked / MANIFEST).is_file():
                 raise RegistryError("bundle_invalid", f"archive has no {MANIFEST} (a bundle folder holds it at its top)")
-            manifest = verify_bundle(unpacked)
+            try:
+                manifest = verify_bundle(unpacked)
+            except BundleError as exc:
+                # Name the file inside the archive, not this server's scratch folder.
+                raise RegistryError("bundle_invalid", str(exc).replace(f"{unpacked}{os.sep}", "")) from exc
             bundle_id = manifest.bundle_id
             if not BUNDLE_ID.match(bundle_id):
                 raise RegistryError("bundle_invalid", f"{MANIFEST}: bundle_id {bundle_id!r} is not a safe folder name")
@@ -351,6 +355,10 @@ class Registry:
 
     def _load_active(self, bundle_id: str, previous: str | None) -> None:
         entry = self.entry(bundle_id)
+        if entry.manifest.bundle_id != bundle_id:
+            raise RegistryError("bundle_invalid", f"bundle folder {bundle_id!r} holds a manifest of {entry.manifest.bundle_id!r}")
+        if manifest_sha256(entry.path) != entry.manifest_sha256:
+            raise RegistryError("bundle_invalid", f"bundle {bundle_id!r}: {MANIFEST} changed since it was stored; refused")
         engine = Engine.load(entry.path, self.engine_options)
         engine.warmup()
         # Pointer first: if the process dies now, it restarts on the bundle it was told to serve.

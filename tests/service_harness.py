@@ -19,6 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 STB = ROOT / "assets" / "stb"
 ADMIN_TOKEN = "test-admin-token-0123456789"
+LIMITS = {"image_bytes": 1_500_000, "image_pixels": 1_000_000, "request_bytes": 8_000_000}
 STARTED = re.compile(r"Uvicorn running on (http://127\.0\.0\.1:\d+)")
 
 
@@ -95,7 +96,10 @@ def stb_request() -> tuple[dict, dict]:
 @pytest.fixture(scope="session")
 def service_server(tmp_path_factory) -> Server:
     """One service for the session, with an admin token; a queue of 24 pairs and batches of up
-    to 32 pairs per call, so a 25-pair batch meets a full queue whatever the timing."""
-    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32)
+    to 32 pairs per call, so a 25-pair batch meets a full queue whatever the timing; limits
+    small enough for a test to pass them cheaply (the STB PNGs are 0.8 MB, 640x480)."""
+    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32,
+                          max_image_bytes=LIMITS["image_bytes"], max_image_pixels=LIMITS["image_pixels"],
+                          max_request_bytes=LIMITS["request_bytes"])
     yield server
     server.stop()

@@ -1,0 +1,224 @@
+"""The bundle store through HTTP (upload, activate, roll back, delete, retention, restart)
+and the archive extraction's refusals, on a real uvicorn and real bundle files."""
+
+import io
+import json
+import shutil
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from handpose.bundle import MANIFEST
+from service.registry import RegistryError, extract_archive
+from service_harness import ADMIN_TOKEN, start_server, stb_request
+from test_service_api import assert_error
+
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED = ROOT / "models" / "bundles"
+
+
+def shipped_bundle() -> Path:
+    return next(p for p in sorted(SHIPPED.iterdir()) if (p / MANIFEST).is_file())
+
+
+def bundle_bytes() -> int:
+    return sum(p.stat().st_size for p in shipped_bundle().rglob("*") if p.is_file())
+
+
+def tar_gz(entries: list[tuple[tarfile.TarInfo, bytes | None]]) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        for info, data in entries:
+            if data is not None:
+                info.size = len(data)
+            tar.addfile(info, io.BytesIO(data) if data is not None else None)
+    return buf.getvalue()
+
+
+def file_entry(name: str, data: bytes) -> tuple[tarfile.TarInfo, bytes]:
+    return tarfile.TarInfo(name), data
+
+
+def variant(tmp: Path, bundle_id: str, bone_factor: float = 2.0, tamper: bool = False) -> bytes:
+    """The shipped bundle under another id, its reference bone scaled (so its joints in mm are
+    bone_factor times the shipped one's: an answer shows which bundle computed it)."""
+    src = shipped_bundle()
+    folder = tmp / bundle_id
+    shutil.rmtree(folder, ignore_errors=True)
+    shutil.copytree(src, folder)
+    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest["bundle_id"] = bundle_id
+    manifest["reference_bone_mm"] = manifest["reference_bone_mm"] * bone_factor
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    if tamper:
+        model = folder / manifest.get("model", "model.onnx")
+        data = bytearray(model.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        model.write_bytes(bytes(data))
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        tar.add(folder, arcname=bundle_id)
+    return buf.getvalue()
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    size = bundle_bytes()
+    server = start_server(tmp_path_factory.mktemp("registry") / "data", keep_bundles=3,
+                          max_unpacked_bytes=size + (1 << 20), max_bundle_bytes=size + (8 << 20))
+    yield server, tmp_path_factory.mktemp("variants")
+    server.stop()
+
+
+def upload(c, data: bytes, token: str = ADMIN_TOKEN, **params):
+    return c.post("/v1/bundles", content=data, params=params,
+                  headers={"Authorization": f"Bearer {token}", "Content-Type": "application/gzip"})
+
+
+def pose(c):
+    files, data = stb_request()
+    r = c.post("/v1/pose", files=files, data=data)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_fresh_store_serves_the_shipped_bundle(store):
+    server, _ = store
+    with server.client() as c:
+        listing = c.get("/v1/bundles").json()
+    assert listing["active"] == shipped_bundle().name and listing["previous"] is None
+    assert [b["bundle_id"] for b in listing["bundles"]] == [shipped_bundle().name]
+    assert json.loads((server.data_dir / "active.json").read_text())["active"] == shipped_bundle().name
+
+
+def test_rollback_without_previous(store):
+    server, _ = store
+    with server.client() as c:
+        assert_error(c.post("/v1/bundles/rollback", headers=server.admin()), 409, "no_previous_bundle")
+
+
+def test_archive_round_trip(store, tmp_path):
+    server, _ = store
+    with server.client() as c:
+        r = c.get(f"/v1/bundles/{shipped_bundle().name}/archive")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/gzip"
+    out = tmp_path / "x"
+    out.mkdir()
+    (tmp_path / "a.tar.gz").write_bytes(r.content)
+    extract_archive(tmp_path / "a.tar.gz", out, 1 << 30, 64)
+    for name in json.loads((shipped_bundle() / MANIFEST).read_text())["files"]:
+        assert (out / name).read_bytes() == (shipped_bundle() / name).read_bytes()
+
+
+def test_upload_activate_rollback_delete(store):
+    server, tmp = store
+    a = shipped_bundle().name
+    with server.client() as c:
+        before = pose(c)
+        r = upload(c, variant(tmp, "variant-b"))
+        assert r.status_code == 201, r.text
+        assert r.json()["bundle_id"] == "variant-b" and not r.json()["active"]
+        assert_error(upload(c, variant(tmp, "variant-b")), 409, "bundle_exists")
+        assert pose(c)["bundle_id"] == a  # stored, not yet serving
+
+        r = c.post("/v1/bundles/variant-b/activate", headers=server.admin())
+        assert r.json() == {"active": "variant-b", "previous": a}
+        after = pose(c)
+        assert after["bundle_id"] == "variant-b"
+        # Twice the reference bone: twice the millimetres (the named bundle computed it).
+        assert np.allclose(after["view1"]["joints_mm"], 2.0 * np.asarray(before["view1"]["joints_mm"]), atol=1e-3)
+        assert_error(c.delete("/v1/bundles/variant-b", headers=server.admin()), 409, "bundle_active")
+        assert 'bundle_id="variant-b"} 1.0' in c.get("/metrics").text
+
+        assert c.post("/v1/bundles/rollback", headers=server.admin()).json() == {"active": a, "previous": "variant-b"}
+        assert pose(c)["bundle_id"] == a
+        assert c.delete("/v1/bundles/variant-b", headers=server.admin()).status_code == 204
+        listing = c.get("/v1/bundles").json()
+        assert listing["previous"] is None and [b["bundle_id"] for b in listing["bundles"]] == [a]
+        assert_error(c.get("/v1/bundles/variant-b"), 404, "bundle_not_found")
+
+
+def test_corrupt_upload_is_refused_and_the_old_bundle_serves(store):
+    server, tmp = store
+    with server.client() as c:
+        active = c.get("/readyz").json()["bundle_id"]
+        assert_error(upload(c, variant(tmp, "tampered", tamper=True), activate="true"), 422, "bundle_invalid")
+        assert_error(upload(c, b"\x1f\x8b this is no archive"), 400, "archive_invalid")
+        assert_error(upload(c, tar_gz([file_entry("b/readme.txt", b"hi")])), 422, "bundle_invalid")
+        assert pose(c)["bundle_id"] == active
+        assert [b["bundle_id"] for b in c.get("/v1/bundles").json()["bundles"]] == [active]
+    assert not any((server.data_dir / "tmp").iterdir())  # nothing half-stored
+
+
+@pytest.mark.parametrize("kind", ["dotdot", "absolute", "symlink", "hardlink", "device"])
+def test_unsafe_archive_is_refused(store, kind):
+    server, _ = store
+    if kind == "dotdot":
+        entries = [file_entry("b/../../escape.txt", b"x")]
+    elif kind == "absolute":
+        entries = [file_entry("/tmp/escape.txt", b"x")]
+    else:
+        info = tarfile.TarInfo("b/link")
+        info.type = {"symlink": tarfile.SYMTYPE, "hardlink": tarfile.LNKTYPE, "device": tarfile.CHRTYPE}[kind]
+        info.linkname = "/etc/passwd"
+        entries = [(info, None)]
+    with server.client() as c:
+        assert_error(upload(c, tar_gz(entries)), 400, "archive_unsafe")
+    assert not (server.data_dir.parent / "escape.txt").exists()
+
+
+def test_unpacked_size_limit(store):
+    server, _ = store
+    size = bundle_bytes() + (1 << 20) + 1
+    with server.client() as c:
+        assert_error(upload(c, tar_gz([file_entry("b/zeros.bin", b"\0" * size)])), 413, "archive_too_large")
+
+
+def test_upload_limits_and_type(store):
+    server, _ = store
+    with server.client() as c:
+        big = b"\0" * (bundle_bytes() + (8 << 20) + 1)
+        assert_error(upload(c, big), 413, "payload_too_large")
+        r = c.post("/v1/bundles", content=b"x", headers={**server.admin(), "Content-Type": "text/plain"})
+        assert_error(r, 415, "unsupported_media_type")
+        assert_error(upload(c, b"", ), 400, "archive_invalid")
+
+
+def test_retention_keeps_the_last_n(store):
+    server, tmp = store
+    with server.client() as c:
+        for name in ("keep-1", "keep-2", "keep-3"):
+            assert upload(c, variant(tmp, name, 1.0)).status_code == 201
+        ids = [b["bundle_id"] for b in c.get("/v1/bundles").json()["bundles"]]
+    # keep 3: the active (shipped) one always stays, the oldest other arrival goes.
+    assert ids == [shipped_bundle().name, "keep-2", "keep-3"]
+
+
+def test_restart_serves_what_the_pointer_says(store):
+    server, _ = store
+    with server.client() as c:
+        assert c.post("/v1/bundles/keep-3/activate", headers=server.admin()).status_code == 200
+    assert server.stop() == 0
+    again = start_server(server.data_dir)
+    try:
+        with again.client() as c:
+            assert c.get("/readyz").json()["bundle_id"] == "keep-3"
+            assert c.get("/v1/bundles").json()["previous"] == shipped_bundle().name
+    finally:
+        again.stop()
+
+
+def test_extract_archive_refusals(tmp_path):
+    cases = {"dotdot": [file_entry("../x", b"1")], "absolute": [file_entry("/x", b"1")],
+             "many": [file_entry(f"f{i}", b"1") for i in range(5)], "big": [file_entry("f", b"1" * 100)]}
+    for name, entries in cases.items():
+        archive = tmp_path / f"{name}.tar.gz"
+        archive.write_bytes(tar_gz(entries))
+        dest = tmp_path / name
+        dest.mkdir()
+        with pytest.raises(RegistryError) as err:
+            extract_archive(archive, dest, max_unpacked=50, max_members=4)
+        assert err.value.code in {"archive_unsafe", "archive_invalid", "archive_too_large"}
+    assert not (tmp_path.parent / "x").exists()
