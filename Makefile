@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The service on the shipped bundle (a fresh data dir is seeded with it); uvicorn serves until Ctrl-C.
 run: $(STAMP)
-	$(PY) -m adapter demo
+	@echo "S2DHand service: http://$${S2DHAND_HOST:-127.0.0.1}:$${S2DHAND_PORT:-8000} (API docs at /docs)"
+	S2DHAND_DATA_DIR=$${S2DHAND_DATA_DIR:-data/service} $(PY) -m service
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -117,10 +117,9 @@ def batch_stats(url: str) -> tuple[float, float]:
 def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("S2DHAND_")}
     env.update({"PYTHONPATH": str(ROOT), "S2DHAND_PORT": "0", "S2DHAND_DATA_DIR": str(data_dir),
-                "S2DHAND_LOG_LEVEL": "warning"})
+                "S2DHAND_LOG_LEVEL": "info"})  # info: uvicorn's start-up line carries the URL
     log = data_dir.parent / "server.log"
     with open(log, "wb") as out:
-        env["S2DHAND_LOG_LEVEL"] = "info"
         proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
     for _ in range(1200):
         m = re.search(r"Uvicorn running on (http://\S+:\d+)", log.read_text(errors="replace"))

@@ -200,7 +200,7 @@ def test_restart_serves_what_the_pointer_says(store):
     server, _ = store
     with server.client() as c:
         assert c.post("/v1/bundles/keep-3/activate", headers=server.admin()).status_code == 200
-    assert server.stop() == 0
+    assert server.stop() in (0, -15)  # uvicorn re-raises the SIGTERM it handled
     again = start_server(server.data_dir)
     try:
         with again.client() as c:

@@ -42,7 +42,9 @@ def list_bundles(reg: Registry = Depends(registry)) -> BundleList:
 
 @router.post("", response_model=BundleInfo, status_code=201, responses=CHANGE_ERRORS, dependencies=[Depends(require_admin)],
              summary="upload a bundle (.tar.gz of its folder, the request body); verified before it is stored",
-             openapi_extra={"requestBody": {"required": True, "content": {"application/gzip": {"schema": {"type": "string", "format": "binary"}}}}})
+             description="The body is the archive itself, sent as application/octet-stream or application/gzip.",
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
 async def upload_bundle(request: Request, activate: bool = Query(False, description="activate it once stored"),
                         reg: Registry = Depends(registry), cfg: Settings = Depends(settings)) -> BundleInfo:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
