@@ -31,7 +31,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     registry = Registry(settings.data_dir, settings.shipped_bundles_dir, keep=settings.keep_bundles,
                         engine_options=EngineOptions(intra_op_threads=settings.intra_op_threads),
                         max_unpacked_bytes=settings.max_unpacked_bytes,
-                        max_archive_members=settings.max_archive_members)
+                        max_archive_members=settings.max_archive_members, warmup_batch=settings.max_batch)
     registry.on_activate = lambda bundle_id: (metrics.set_active(bundle_id), metrics.swaps.inc())
     batcher = MicroBatcher(settings.max_batch, settings.max_wait_ms, settings.max_queue,
                            on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set)

@@ -14,11 +14,11 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from service.batching import MicroBatcher, Overloaded
-from service.engine import PairInput, PairOutput, ViewOutput, decode_image
+from service.engine import PairInput, PairOutput, ViewOutput, check_box, decode_image
 from service.errors import ServiceError
 from service.registry import Registry
 from service.schemas import FusedPose, PoseResponse, Timings, ViewPose
-from service.streams import StreamTracker, box_overlaps_image
+from service.streams import StreamTracker
 
 
 @dataclass(frozen=True)
@@ -102,10 +102,9 @@ class PoseService:
                     box1, sources[0] = tracked[0], "stream"
                 if box2 is None:
                     box2, sources[1] = tracked[1], "stream"
-        for box, image, field in ((box1, image1, "box1"), (box2, image2, "box2")):
-            if box is not None and not box_overlaps_image(box, *image.shape[:2]):
-                h, w = image.shape[:2]
-                raise ServiceError(422, "box_outside_image", f"{p}{field}: {np.round(box, 1).tolist()} misses the {w}x{h} image", p + field)
+        # The engine's own box rule, checked here so a bad box is refused before it is queued.
+        box1 = check_box(box1, *image1.shape[:2], p + "box1")
+        box2 = check_box(box2, *image2.shape[:2], p + "box2")
         pair = PairInput(image1=image1, image2=image2, box1=box1, box2=box2, left=req.hand == "left",
                          hand_scale_mm=req.hand_scale_mm)
         return pair, (sources[0], sources[1]), image1.shape[:2], image2.shape[:2]

@@ -171,9 +171,9 @@ class Registry:
 
     def __init__(self, data_dir: Path, shipped_dir: Path | None = None, keep: int = 5,
                  engine_options: EngineOptions | None = None, max_unpacked_bytes: int = 1 << 30,
-                 max_archive_members: int = 64):
+                 max_archive_members: int = 64, warmup_batch: int = 1):
         self.data_dir, self.shipped_dir, self.keep = Path(data_dir), shipped_dir, keep
-        self.engine_options = engine_options
+        self.engine_options, self.warmup_batch = engine_options, warmup_batch
         self.max_unpacked_bytes, self.max_archive_members = max_unpacked_bytes, max_archive_members
         self.bundles_dir, self.tmp_dir = self.data_dir / "bundles", self.data_dir / "tmp"
         self.engine: Engine | None = None  # read without the lock: a reference swap is atomic
@@ -361,6 +361,8 @@ class Registry:
             raise RegistryError("bundle_invalid", f"bundle {bundle_id!r}: {MANIFEST} changed since it was stored; refused")
         engine = Engine.load(entry.path, self.engine_options)
         engine.warmup()
+        if self.warmup_batch > 1:  # ORT sizes its buffers on first use of a batch shape
+            engine.warmup(self.warmup_batch)
         # Pointer first: if the process dies now, it restarts on the bundle it was told to serve.
         atomic_write_json(self.data_dir / POINTER, {"active": bundle_id, "previous": previous})
         self.engine = engine

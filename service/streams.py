@@ -11,12 +11,15 @@ import time
 import numpy as np
 
 from handpose.crop import square_box
+from service.engine import ImageError, check_box
 
 
-def box_overlaps_image(box: np.ndarray, height: int, width: int) -> bool:
-    """True when the box (x0, y0, x1, y1) px shares some area with the image."""
-    x0, y0, x1, y1 = (float(v) for v in box)
-    return min(x1, width) > max(x0, 0.0) and min(y1, height) > max(y0, 0.0)
+def _usable(box: np.ndarray, shape: tuple[int, int]) -> bool:
+    try:
+        check_box(box, shape[0], shape[1], "box")
+    except ImageError:
+        return False
+    return True
 
 
 class StreamTracker:
@@ -45,7 +48,7 @@ class StreamTracker:
         image (hand gone) forgets the stream, so the next request falls back to its own rule."""
         box1, box2 = square_box(uv1, self.margin), square_box(uv2, self.margin)
         with self._lock:
-            if not (box_overlaps_image(box1, *shape1) and box_overlaps_image(box2, *shape2)):
+            if not (_usable(box1, shape1) and _usable(box2, shape2)):
                 self._boxes.pop(stream, None)
                 return
             self._boxes[stream] = (time.monotonic(), box1, box2)

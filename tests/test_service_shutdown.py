@@ -12,9 +12,10 @@ from service_harness import start_server, stb_request
 from test_service_api import assert_error
 
 
-@pytest.fixture
-def tokenless(tmp_path):
-    server = start_server(tmp_path / "data", token=None)
+@pytest.fixture(scope="module")
+def tokenless(tmp_path_factory):
+    """One server for both tests; the SIGTERM test (last in this file) ends it."""
+    server = start_server(tmp_path_factory.mktemp("tokenless") / "data", token=None)
     yield server
     server.stop()
 
