@@ -111,7 +111,8 @@ class MicroBatcher(Generic[T, R]):
         """Move queued items of the batch's callable into it, up to max_batch, keeping order:
         an item of another callable ends the batch (it starts the next one)."""
         while self._queue and len(batch) < self.max_batch:
-            if batch and self._queue[0].predict is not batch[0].predict:
+            # ==, not `is`: each `engine.predict` is a new bound-method object, equal for one engine.
+            if batch and self._queue[0].predict != batch[0].predict:
                 break
             batch.append(self._queue.popleft())
 
@@ -131,7 +132,7 @@ class MicroBatcher(Generic[T, R]):
             deadline = batch[0].enqueued + self.max_wait_s
             while len(batch) < self.max_batch and not self._closing:
                 remaining = deadline - time.perf_counter()
-                if remaining <= 0 or (self._queue and self._queue[0].predict is not batch[0].predict):
+                if remaining <= 0 or (self._queue and self._queue[0].predict != batch[0].predict):
                     break
                 self._wakeup.clear()
                 try:

@@ -100,6 +100,7 @@ def test_batch_answers_each_pair(client):
     results = r.json()["results"]
     assert len(results) == 3 and all(x["bundle_id"] == r.json()["bundle_id"] for x in results)
     assert np.allclose(results[0]["view1"]["joints_mm"], results[2]["view1"]["joints_mm"], atol=1e-4)
+    assert [x["timings"]["batch_size"] for x in results] == [3, 3, 3]  # one engine call for the three
 
 
 def test_stream_takes_boxes_from_the_last_answer(client):

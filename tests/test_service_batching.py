@@ -48,6 +48,29 @@ def test_concurrent_items_share_one_call_off_the_loop():
     assert f.threads and threading.main_thread().name not in f.threads
 
 
+class Model:
+    def __init__(self, factor: int):
+        self.factor = factor
+
+    def predict(self, items: list[int]) -> list[int]:
+        return [self.factor * i for i in items]
+
+
+def test_bound_methods_of_one_object_share_a_batch():
+    """`engine.predict` is a new bound-method object at every access: same engine, same batch."""
+    async def main():
+        b = MicroBatcher(max_batch=16, max_wait_ms=50, max_queue=64)
+        await b.start()
+        one, two = Model(2), Model(3)
+        res = await asyncio.gather(*(b.submit(one.predict if i < 4 else two.predict, i) for i in range(8)))
+        await b.stop()
+        return res
+
+    res = run(main())
+    assert [r for r, _ in res] == [0, 2, 4, 6, 12, 15, 18, 21]
+    assert [info.batch_size for _, info in res] == [4] * 8
+
+
 def test_max_batch_splits():
     async def main():
         b = MicroBatcher(max_batch=3, max_wait_ms=20, max_queue=64)
