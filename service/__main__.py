@@ -6,6 +6,7 @@ import logging
 import sys
 
 import uvicorn
+from pydantic import ValidationError
 
 from service.app import create_app
 from service.config import Settings
@@ -14,8 +15,10 @@ from service.config import Settings
 def main() -> int:
     try:
         settings = Settings()
-    except Exception as exc:  # pydantic's ValidationError: name the variable and stop
-        print(f"error: bad S2DHAND_* setting: {exc}", file=sys.stderr)
+    except ValidationError as exc:  # one line per bad variable, named as the user set it
+        for err in exc.errors():
+            name = "S2DHAND_" + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"error: {name}={err.get('input')!r}: {err['msg']}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings)

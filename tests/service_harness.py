@@ -51,8 +51,9 @@ class Server:
         return self.proc.returncode
 
 
-def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, **settings) -> Server:
-    """Start the service and wait until /readyz answers 200 (or fail with its log)."""
+def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, ready: bool = True, **settings) -> Server:
+    """Start the service and wait until /readyz answers 200 (or fail with its log); with
+    ready=False only until it listens."""
     data_dir.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if not k.startswith("S2DHAND_")}
     env.update({"PYTHONPATH": str(ROOT), "S2DHAND_HOST": "127.0.0.1", "S2DHAND_PORT": "0",
@@ -75,6 +76,8 @@ def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, **settings) ->
         proc.kill()
         raise RuntimeError(f"service did not start:\n{log.read_text()}")
     server = Server(proc, url, data_dir, log, token)
+    if not ready:
+        return server
     with server.client() as c:
         ready = c.get("/readyz")
         if ready.status_code != 200:

@@ -210,6 +210,23 @@ def test_restart_serves_what_the_pointer_says(store):
         again.stop()
 
 
+def test_store_without_bundles_is_unready_until_one_is_uploaded(tmp_path):
+    empty = tmp_path / "no-shipped-bundles"
+    empty.mkdir()
+    server = start_server(tmp_path / "data", ready=False, shipped_bundles_dir=empty)
+    try:
+        with server.client() as c:
+            assert c.get("/healthz").status_code == 200
+            assert_error(c.get("/readyz"), 503, "no_active_bundle")
+            files, data = stb_request()
+            assert_error(c.post("/v1/pose", files=files, data=data), 503, "no_active_bundle")
+            assert upload(c, variant(tmp_path, "first", 1.0), activate="true").status_code == 201
+            assert c.get("/readyz").json()["bundle_id"] == "first"
+            assert pose(c)["bundle_id"] == "first"
+    finally:
+        server.stop()
+
+
 def test_extract_archive_refusals(tmp_path):
     cases = {"dotdot": [file_entry("../x", b"1")], "absolute": [file_entry("/x", b"1")],
              "many": [file_entry(f"f{i}", b"1") for i in range(5)], "big": [file_entry("f", b"1" * 100)]}

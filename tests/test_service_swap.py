@@ -6,7 +6,6 @@ import os
 import threading
 import time
 
-import cv2
 import numpy as np
 import pytest
 
