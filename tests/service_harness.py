@@ -100,8 +100,9 @@ def stb_request() -> tuple[dict, dict]:
 def service_server(tmp_path_factory) -> Server:
     """One service for the session, with an admin token; a queue of 24 pairs and batches of up
     to 32 pairs per call, so a 25-pair batch meets a full queue whatever the timing; limits
-    small enough for a test to pass them cheaply (the STB PNGs are 0.8 MB, 640x480)."""
-    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32,
+    small enough for a test to pass them cheaply (the STB PNGs are 0.8 MB, 640x480); engine
+    calls of at most 4 pairs (the warm-up runs the largest batch: cheaper start-ups)."""
+    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32, max_batch=4,
                           max_image_bytes=LIMITS["image_bytes"], max_image_pixels=LIMITS["image_pixels"],
                           max_request_bytes=LIMITS["request_bytes"])
     yield server

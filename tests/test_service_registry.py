@@ -66,7 +66,7 @@ def variant(tmp: Path, bundle_id: str, bone_factor: float = 2.0, tamper: bool = 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     size = bundle_bytes()
-    server = start_server(tmp_path_factory.mktemp("registry") / "data", keep_bundles=3,
+    server = start_server(tmp_path_factory.mktemp("registry") / "data", keep_bundles=3, max_batch=4,
                           max_unpacked_bytes=size + (1 << 20), max_bundle_bytes=size + (8 << 20))
     yield server, tmp_path_factory.mktemp("variants")
     server.stop()
@@ -201,7 +201,7 @@ def test_restart_serves_what_the_pointer_says(store):
     with server.client() as c:
         assert c.post("/v1/bundles/keep-3/activate", headers=server.admin()).status_code == 200
     assert server.stop() in (0, -15)  # uvicorn re-raises the SIGTERM it handled
-    again = start_server(server.data_dir)
+    again = start_server(server.data_dir, max_batch=4)
     try:
         with again.client() as c:
             assert c.get("/readyz").json()["bundle_id"] == "keep-3"
@@ -213,7 +213,7 @@ def test_restart_serves_what_the_pointer_says(store):
 def test_store_without_bundles_is_unready_until_one_is_uploaded(tmp_path):
     empty = tmp_path / "no-shipped-bundles"
     empty.mkdir()
-    server = start_server(tmp_path / "data", ready=False, shipped_bundles_dir=empty)
+    server = start_server(tmp_path / "data", ready=False, shipped_bundles_dir=empty, max_batch=4)
     try:
         with server.client() as c:
             assert c.get("/healthz").status_code == 200

@@ -15,7 +15,7 @@ from test_service_api import assert_error
 @pytest.fixture(scope="module")
 def tokenless(tmp_path_factory):
     """One server for both tests; the SIGTERM test (last in this file) ends it."""
-    server = start_server(tmp_path_factory.mktemp("tokenless") / "data", token=None)
+    server = start_server(tmp_path_factory.mktemp("tokenless") / "data", token=None, max_batch=4)
     yield server
     server.stop()
 
