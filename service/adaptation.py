@@ -300,6 +300,23 @@ class Adaptations:
         if self.runner is not None:
             self.runner.close()
 
+    def attach_metrics(self, registry) -> None:
+        """Gauges on a prometheus CollectorRegistry: whether the layout looks changed, the
+        alarm's statistics, live jobs."""
+        from prometheus_client import Gauge
+
+        def stat(key: str):
+            return lambda: float(self.alarm_status().get(key) or 0.0)
+
+        Gauge("s2dhand_layout_changed", "1 when the layout-change alarm is raised",
+              registry=registry).set_function(lambda: float(bool(self.alarm_status().get("changed"))))
+        Gauge("s2dhand_layout_rotation_shift_deg", "alarm, 3D route: shift of the recent window's mean rotation",
+              registry=registry).set_function(stat("rotation_shift_deg"))
+        Gauge("s2dhand_layout_epipolar_px", "alarm, 2D route: recent median epipolar error (0 without intrinsics)",
+              registry=registry).set_function(stat("epipolar_px"))
+        Gauge("s2dhand_adaptation_jobs_live", "adaptation jobs queued, running, exporting, checking or interrupted",
+              registry=registry).set_function(lambda: float(sum(j.live for j in self.store.list(limit=1000))))
+
     # ----- layout ------------------------------------------------------------------------
     def layout(self) -> dict:
         path = self.data_dir / "layout.json"

@@ -9,7 +9,8 @@ import logging
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
-from service.api import bundles, health, pose
+from service.adaptation import Adaptations, JobSettings
+from service.api import adaptations, bundles, health, layout, pose
 from service.batching import MicroBatcher
 from service.config import Settings
 from service.engine import EngineOptions
@@ -36,17 +37,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     batcher = MicroBatcher(settings.max_batch, settings.max_wait_ms, settings.max_queue,
                            on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set)
     streams = StreamTracker(settings.stream_margin, settings.stream_ttl_s, settings.max_streams)
+    jobs = Adaptations(settings.data_dir, registry, JobSettings())
+    jobs.attach_metrics(metrics.registry)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         await run_in_threadpool(registry.open)
         await batcher.start()
+        await run_in_threadpool(jobs.start)
         log.info("serving bundle %s", registry.engine.bundle_id if registry.engine else None)
         try:
             yield
         finally:
             # uvicorn has already waited for the requests in flight; finish anything queued.
             await batcher.stop()
+            await run_in_threadpool(jobs.stop)
 
     app = FastAPI(title="S2DHand hand-pose service", version="1", lifespan=lifespan,
                   description="Two images of one moment in, the hand's 21 joints out (per view and fused, "
@@ -54,14 +59,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings, app.state.metrics, app.state.registry = settings, metrics, registry
     app.state.pose = PoseService(registry, batcher, streams, settings.max_image_bytes, settings.max_image_pixels,
                                  settings.retry_after_s)
+    app.state.pose.observers.append(jobs.observe)  # the layout alarm and the kept recent pairs
+    app.state.adaptations = jobs
     install_handlers(app)
     app.include_router(health.router)
     app.include_router(pose.router)
     app.include_router(bundles.router)
+    app.include_router(adaptations.router)
+    app.include_router(layout.router)
 
     def limit_for(method: str, path: str) -> int:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":
             return settings.max_bundle_bytes
+        if method == "POST" and path.rstrip("/") == "/v1/adaptations":
+            return jobs.settings.max_pairs_bytes
         return settings.max_request_bytes
 
     app.add_middleware(BodyLimit, limit_for=limit_for)

@@ -83,6 +83,7 @@ class PoseService:
         self.registry, self.batcher, self.streams = registry, batcher, streams
         self.retry_after_s = retry_after_s
         self.max_image_bytes, self.max_image_pixels = max_image_bytes, max_image_pixels
+        self.observers: list = []  # callables (PairInput, PairOutput) told of every answered pair; must not block
 
     def _decode(self, data: bytes, field: str) -> np.ndarray:
         if len(data) > self.max_image_bytes:
@@ -126,6 +127,8 @@ class PoseService:
         layout = engine.manifest.layout
         for req, (pair, sources, shape1, shape2), (out, info) in zip(requests, prepared, results):
             out: PairOutput
+            for observe in self.observers:
+                observe(pair, out)
             if req.stream is not None:
                 self.streams.record(req.stream, out.view1.uv, out.view2.uv, shape1, shape2)
             disagreement = float(out.disagreement_deg)
