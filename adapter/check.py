@@ -16,9 +16,9 @@ measures need no labels:
   on the held-out pairs), where the layout's intrinsics and the crops' transforms are known;
 - confidence: mean heatmap maximum over joints, views and pairs.
 
-The rule (CheckRule): the new model must agree better and be no worse on the other measures
-(within tolerances). A model that agrees by collapsing to a fixed hand is caught by the
-confidence guard and, where intrinsics exist, by the epipolar one.
+The rule (CheckRule): better than the baseline on at least one measure by more than its
+tolerance, worse on none by more than its tolerance. A model that agrees by collapsing to a
+fixed hand is caught by the confidence measure and, where intrinsics exist, the epipolar one.
 """
 
 from __future__ import annotations
@@ -45,13 +45,16 @@ CROPS_FILE = "crops.json"  # optional in a folder of pairs: {NAME: {"view1": 2x3
 
 @dataclass(frozen=True)
 class CheckRule:
-    """Tolerances of the decision: min_gain_mm (agreement must improve by at least this),
-    disagreement_tol_deg, epipolar_tol (relative), confidence_tol (absolute)."""
+    """Per measure, the difference below which new and baseline count as equal: agreement_mm
+    (mm), disagreement_deg (degrees), epipolar (relative), confidence (absolute). The new
+    model is accepted when it is better than the baseline on at least one measure by more than
+    its tolerance and worse on none by more than its tolerance (with a few held-out pairs every
+    measure is noisy; no single one decides)."""
 
-    min_gain_mm: float = 0.0
-    disagreement_tol_deg: float = 2.0
-    epipolar_tol: float = 0.10
-    confidence_tol: float = 0.05
+    agreement_mm: float = 0.5
+    disagreement_deg: float = 1.0
+    epipolar: float = 0.05
+    confidence: float = 0.01
 
 
 def split_holdout(n: int, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
@@ -101,20 +104,20 @@ def label_free_figures(v1: ViewPrediction, v2: ViewPrediction, r: np.ndarray,
 
 
 def decide(new: dict, base: dict, rule: CheckRule = CheckRule()) -> tuple[bool, list[str]]:
-    """Accept `new` over `base` (figures of label_free_figures)? Returns (accepted, the
-    reasons it was not, empty when accepted)."""
-    reasons = []
-    if not new["agreement_mm"] < base["agreement_mm"] - rule.min_gain_mm:
-        reasons.append(f"views agree no better: {new['agreement_mm']:.2f} mm vs the baseline's "
-                       f"{base['agreement_mm']:.2f} mm")
-    if new["disagreement_deg"] > base["disagreement_deg"] + rule.disagreement_tol_deg:
-        reasons.append(f"rotation disagreement {new['disagreement_deg']:.1f}° vs {base['disagreement_deg']:.1f}°")
+    """Accept `new` over `base` (figures of label_free_figures)? Returns (accepted, reasons):
+    the measures it lost on, or "no measure better" when it won none."""
+    # (name, new - base in "worse" direction, tolerance); lower is better except confidence.
+    diffs = [("agreement_mm", new["agreement_mm"] - base["agreement_mm"], rule.agreement_mm),
+             ("disagreement_deg", new["disagreement_deg"] - base["disagreement_deg"], rule.disagreement_deg),
+             ("confidence", base["confidence"] - new["confidence"], rule.confidence)]
     if new.get("epipolar_px") is not None and base.get("epipolar_px") is not None:
-        if new["epipolar_px"] > base["epipolar_px"] * (1.0 + rule.epipolar_tol):
-            reasons.append(f"epipolar error {new['epipolar_px']:.2f} px vs {base['epipolar_px']:.2f} px")
-    if new["confidence"] < base["confidence"] - rule.confidence_tol:
-        reasons.append(f"confidence fell to {new['confidence']:.3f} from {base['confidence']:.3f}")
-    return not reasons, reasons
+        diffs.append(("epipolar_px", (new["epipolar_px"] - base["epipolar_px"]) / max(base["epipolar_px"], 1e-9),
+                      rule.epipolar))
+    worse = [f"{k} worse: {new[k]:.3f} vs the baseline's {base[k]:.3f}" for k, d, tol in diffs if d > tol]
+    better = [k for k, d, tol in diffs if d < -tol]
+    if not better:
+        worse.append("no measure better than the baseline beyond its tolerance")
+    return not worse, worse
 
 
 def read_crop_affines(root: str | Path, names: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
