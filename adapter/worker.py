@@ -136,6 +136,10 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
         settings["beta"] = float("inf")
     settings.setdefault("bf16", native_bf16())
     settings.setdefault("n_init", len(train))
+    from dataclasses import fields
+
+    if "save_every" in {f.name for f in fields(AdaptConfig)}:  # mid-epoch checkpoints, where adapt has them
+        settings.setdefault("save_every", 1)  # a kill -9 then loses at most one step
     cfg = AdaptConfig(checkpoint=str(base_ckpt), data=str(pairs_dir), split="adapt", cams=("view1", "view2"),
                       out=str(work / "adapt"), **settings)
     adapted = work / "adapt" / "adapted.pt"

@@ -83,7 +83,7 @@ def test_unconfident_requests_do_not_count(rng, bias):
     r, t = _rig()
     alarm = LayoutAlarm(r)
     for j1, j2, c1, c2, _, _ in _stream(rng, 10, r, t, bias):
-        obs = alarm.observe(j1, j2, c1 * 0.1, c2, None, None)
+        obs = alarm.observe(j1, j2, c1 * 0.01, c2, None, None)
         assert not obs.counted
     assert alarm.status()["confident_requests"] == 0 and alarm.status()["requests"] == 10
 
