@@ -1,0 +1,118 @@
+"""Behaviour unchanged: the adaptation's log for a fixed seed, at a tiny size, equals the
+one recorded on the code before the training loop was refactored (tests/fixtures/).
+
+Everything is made here, in memory: a light DetNet initialised from seed 0 (not trained:
+its predictions are arbitrary but fixed), and 8 pairs of dot crops, each joint of a
+random hand a bright dot, the second view the same hand turned by a fixed rotation. Rerun
+this file as a script to record the fixture again (only on purpose: a new behaviour).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "adapt_log_seed0.json"
+# what a log holds that is not behaviour: wall time, where it ran, the file's name and hash
+_NOT_BEHAVIOUR = ("adapt_seconds", "checkpoint", "source_sha256")
+
+
+def dot_pairs(n: int = 8, seed: int = 0):
+    """n pairs of 128x128 crops (uint8 PairSet): a random hand's 21 joints as bright dots in
+    view 1 and, turned 20° about y, in view 2 (orthographic, 1 px per mm), on noise of
+    another brightness in each view (so that the untrained net's two views disagree)."""
+    from adapter.adapt import PairSet
+
+    rng = np.random.default_rng(seed)
+    hands = rng.normal(scale=18.0, size=(n, 21, 3))
+    hands[:, 0] = 0.0
+    a = math.radians(20.0)
+    r = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    views = []
+    for joints, background in ((hands, 40), (hands @ r.T, 90)):
+        uv = np.clip(64 + joints[..., :2], 2, 125).astype(int)
+        im = rng.integers(background - 30, background + 30, size=(n, 3, 128, 128)).astype(np.uint8)
+        for i in range(n):
+            for j, (u, v) in enumerate(uv[i]):
+                im[i, :, v - 1:v + 2, u - 1:u + 2] = 110 + 6 * j
+        views.append(torch.from_numpy(im))
+    return PairSet(views[0], views[1], np.arange(n))
+
+
+def seed0_model(path: Path) -> Path:
+    from adapter.checkpoint import save_checkpoint
+    from adapter.detnet import build_detnet
+
+    torch.manual_seed(0)
+    model = build_detnet("light")
+    with torch.no_grad():  # hand-sized joints that vary from image to image, not all near 0
+        head = model.lmap_0.prediction
+        head.weight.mul_(400.0)
+        head.bias.copy_(0.3 * torch.randn(head.bias.shape))
+    return save_checkpoint(path, model, reference_bone_mm=80.0)
+
+
+def tiny_config(tmp: Path, **kw):
+    from adapter.adapt import AdaptConfig
+
+    base = dict(checkpoint=str(tmp / "seed0.pt"), data="in-memory", out=str(tmp / "run"), epochs=2,
+                batch_size=4, n_init=8, rgr_iters=3, bf16=False, seed=0,
+                rotation_momentum=0.9)  # R moves visibly in 4 steps
+    return AdaptConfig(**{**base, **kw})
+
+
+def run_tiny(tmp: Path) -> dict:
+    """The tiny adaptation's log.json, less what is not behaviour (and the out folder)."""
+    from adapter.adapt import adapt
+
+    seed0_model(tmp / "seed0.pt")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one summation order, whatever the machine's core count
+    try:
+        adapt(tiny_config(tmp), pairs=dot_pairs())
+    finally:
+        torch.set_num_threads(threads)
+    log = json.loads((tmp / "run" / "log.json").read_text())
+    for key in _NOT_BEHAVIOUR:
+        log.pop(key, None)
+    for key in ("out", "checkpoint"):
+        log["config"].pop(key)
+    return log
+
+
+def _assert_same(got, want, where: str = "log") -> None:
+    if isinstance(want, dict):
+        assert isinstance(got, dict), where
+        for k, v in want.items():  # settings added since stay out of the fixture's keys
+            assert k in got, f"{where}.{k} missing"
+            _assert_same(got[k], v, f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            _assert_same(g, w, f"{where}[{i}]")
+    elif isinstance(want, float):
+        # recorded on one CPU; another ISA may round a few ulps differently
+        assert got == pytest.approx(want, rel=1e-6, abs=1e-9), where
+    else:
+        assert got == want, where
+
+
+def test_the_adaptation_log_for_a_fixed_seed_is_the_recorded_one(tmp_path):
+    want = json.loads(FIXTURE.read_text())
+    got = run_tiny(tmp_path)
+    assert len(want["steps"]) == 4 and want["finished"]
+    _assert_same(got, want)
+
+
+if __name__ == "__main__":  # record the fixture: PYTHONPATH=. python tests/test_adapt_log.py
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        FIXTURE.write_text(json.dumps(run_tiny(Path(d)), indent=1) + "\n")
+    print(f"wrote {FIXTURE}", file=sys.stderr)
