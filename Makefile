@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench bench-all clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,8 +21,13 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# lists every benchmark and how to start it (python -m bench.NAME); `make bench-all` runs those
+# that need nothing but the repository
 bench: $(STAMP)
-	$(PY) -m bench.bench_detnet
+	$(PY) -m bench
+
+bench-all: $(STAMP)
+	$(PY) -m bench all
 
 clean:
 	rm -rf $(VENV) .pytest_cache

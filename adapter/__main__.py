@@ -1,4 +1,9 @@
-"""`python -m adapter COMMAND ...`: the offline tools, one subcommand each."""
+"""`python -m adapter COMMAND ...`: the offline tools, one subcommand each.
+
+One error boundary for all of them: the adapter's own errors (adapter.errors.user_errors:
+a corrupt checkpoint, a missing data set, a setting out of range) end as one line
+`error: ...` on stderr and exit status 1; any other exception is a bug and keeps its
+traceback."""
 
 from __future__ import annotations
 
@@ -22,8 +27,14 @@ def main(argv: list[str] | None = None) -> int:
         for name, (_, help_) in COMMANDS.items():
             print(f"  {name:<10} {help_}")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
+    from adapter.errors import user_errors
+
     module = importlib.import_module(COMMANDS[argv[0]][0])
-    return module.main(argv[1:])
+    try:
+        return module.main(argv[1:])
+    except user_errors() as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -24,11 +24,10 @@ import argparse
 import copy
 import json
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -36,39 +35,84 @@ from tqdm import tqdm
 
 from adapter import s2dhand
 from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
+from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.detnet import DetNet
-from adapter.loss import cell_gaussians, detnet_loss, make_targets
-from adapter.pretrain import epoch_batches, stop_on_signal
+from adapter.errors import ConfigError, StaleStateError, TrainingError
+from adapter.loss import WEIGHTS, LossWeights, cell_gaussians, detnet_loss, make_targets
+from adapter.training import Schedule, run_epochs, steps_per_epoch
 from handpose.geometry import rotation_angle
+from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
+
+__all__ = ["AdaptConfig", "StaleStateError", "PairSet", "TeacherView", "LabelFn", "adapt", "load_pairs",
+           "open_pairs", "paper_labels", "config_record", "stored_config", "check_resumable",
+           "target_weights", "WEIGHTS_3D", "main"]
+
+WEIGHTS_3D = ("teacher", "peak", "label")
+
+
+def check_weight_3d(kind: str) -> str:
+    """`kind` if it is one of WEIGHTS_3D, else a ConfigError naming the choices."""
+    if kind not in WEIGHTS_3D:
+        raise ConfigError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
+    return kind
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    checkpoint: str = "models/pretrained/detnet_light.pt"
-    data: str = "data/h1"
-    split: str = "adapt"
-    cams: tuple[str, str] = ("top_left", "top_right")
-    out: str = "runs/adapt"
-    epochs: int = 3
-    batch_size: int = 32
-    lr: float = 5e-4
-    teacher_momentum: float = 0.99
-    rotation_momentum: float = 0.999
-    n_init: int = 1000  # pairs for the initial R
-    limit: int = 0  # pairs to adapt on (0: all)
-    alpha: float = 0.7
-    beta: float = math.inf
-    use_abm: bool = True
-    use_rgr: bool = True
-    rgr_iters: int = 20
-    scale: str = "rms"  # view 2 -> view 1 scale before merging: rms | lsq | bone (s2dhand.relative_scale)
-    weight_3d: str = "teacher"  # where D* / L* count: teacher | peak | label (target_weights)
-    bf16: bool = True
-    seed: int = 0
-    stop_after: int = 0  # end this invocation after N steps, resumable (0: never)
+    """Every setting of one adaptation; the command line is built from these fields
+    (adapter.cli), and the paper's defaults reproduce its runs."""
 
-    def __post_init__(self) -> None:
-        check_weight_3d(self.weight_3d)  # refused when configured, before minutes of loading
+    checkpoint: str = setting("models/pretrained/detnet_light.pt", "the pre-trained DetNet to adapt")
+    data: str = setting("data/h1", "a generated headset set, or a folder of pairs (view1/NAME.png beside "
+                        "view2/NAME.png)")
+    split: str = setting("adapt", "the headset set's split to adapt on")
+    cams: tuple[str, str] = setting(("top_left", "top_right"), "the headset set's two cameras (view 1, view 2)")
+    out: str = setting("runs/adapt", "folder for adapted.pt, the resumable last.pt and log.json")
+    epochs: int = setting(3, "passes over the pairs")
+    batch_size: int = setting(32, "pairs per step")
+    lr: float = setting(5e-4, "the student's Adam learning rate")
+    teacher_momentum: float = setting(0.99, "teacher EMA m: θ̄ <- m θ̄ + (1 - m) θ after every step")
+    rotation_momentum: float = setting(0.999, "R update η: R <- mean_SO(3)(η R, (1 - η) batch R)")
+    n_init: int = setting(1000, "pairs the initial R is averaged over")
+    limit: int = setting(0, "adapt on the first N pairs only (0: all)")
+    alpha: float = setting(0.7, "pseudo-label blend: α ABM + (1 - α) RGR")
+    beta: float = setting(math.inf, "ABM attention base: 1 (average), 2.718... (softmax) or inf (most confident)")
+    use_abm: bool = setting(True, "attention-based merging", flag="abm")
+    use_rgr: bool = setting(True, "rotation-guided refinement", flag="rgr")
+    rgr_iters: int = setting(20, "L-BFGS iterations of RGR")
+    scale: str = setting("rms", "how view 2 is brought to view 1's scale before merging (s2dhand.relative_scale)",
+                         choices=s2dhand.SCALES)
+    weight_3d: str = setting("teacher", "where the delta / location targets count (target_weights)",
+                             choices=WEIGHTS_3D)
+    loss_heatmap: float = setting(WEIGHTS.heatmap, "weight of the loss's heatmap term (0: left out)")
+    loss_delta: float = setting(WEIGHTS.delta, "weight of the delta (bone direction) term")
+    loss_location: float = setting(WEIGHTS.location, "weight of the location term")
+    bone_norm: bool = setting(True, "location targets divided by their own 0 -> 9 bone, as DetNet's are "
+                              "(--no-bone-norm: the pseudo-labels as they are)")
+    freeze_bn: bool = setting(False, "keep the student's BatchNorm statistics, the pre-trained ones, never updated")
+    bf16: bool = setting(True, "bf16 autocast (--no-bf16: fp32, faster on CPUs without native bf16)")
+    seed: int = setting(0, "seed of the batch order and of everything random")
+    stop_after: int = setting(0, "end this invocation after N steps with a resumable state (0: never)")
+    save_every: int = setting(0, "also save the resumable state every N steps of an epoch (0: at epoch ends)")
+
+    def __post_init__(self) -> None:  # refused when configured, before minutes of loading
+        check_weight_3d(self.weight_3d)
+        if self.scale not in s2dhand.SCALES:
+            raise ConfigError(f"scale must be one of {s2dhand.SCALES}, got {self.scale!r}")
+        for name in ("alpha", "teacher_momentum", "rotation_momentum"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.beta > 0:
+            raise ConfigError(f"beta must be > 0 (1, 2.718... or inf), got {self.beta}")
+        for name in ("epochs", "n_init", "limit", "rgr_iters", "stop_after", "save_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location)
 
 
 def config_record(cfg: AdaptConfig) -> dict:
@@ -77,8 +121,11 @@ def config_record(cfg: AdaptConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg), default=str))
 
 
-# Settings added after runs were first recorded, with the behaviour every run had before.
-_BEFORE_ADDED = {"weight_3d": "teacher"}
+# Settings added after runs were first recorded; their defaults are how every run behaved before.
+_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every")
+_BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
+# Settings that change how long a run goes or how often it saves, not what it computes.
+_RUN_LENGTH = ("epochs", "stop_after", "save_every")
 
 
 def stored_config(record: dict) -> dict:
@@ -87,17 +134,12 @@ def stored_config(record: dict) -> dict:
     return {**_BEFORE_ADDED, **record}
 
 
-class StaleStateError(ValueError):
-    """A resumable state in --out that was made from another pre-trained model or config."""
-
-
 def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Path) -> None:
     """Refuse to continue a state that is not this run: a different pre-trained file (same
-    name, new bytes included) or different settings. Only the length (epochs, stop_after) may
-    differ: a finished run can be extended."""
-    free = ("epochs", "stop_after")
-    stored = {k: v for k, v in stored_config(state.get("adapt_config", {})).items() if k not in free}
-    wanted = {k: v for k, v in config_record(cfg).items() if k not in free}
+    name, new bytes included) or different settings. Only the length (epochs, stop_after,
+    save_every) may differ: a finished run can be extended."""
+    stored = {k: v for k, v in stored_config(state.get("adapt_config", {})).items() if k not in _RUN_LENGTH}
+    wanted = {k: v for k, v in config_record(cfg).items() if k not in _RUN_LENGTH}
     if state.get("source_sha256") != source_sha256:
         raise StaleStateError(f"{path} was made from another pre-trained model than {cfg.checkpoint} "
                               f"(sha256 {str(state.get('source_sha256'))[:12]} vs {source_sha256[:12]}); "
@@ -145,7 +187,9 @@ def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> 
         im2.append(np.round((np.asarray(item["image2"]) + 0.5) * 255.0).astype(np.uint8))
         frames.append(int(item["frame"]))
     if not im1:
-        raise ValueError(f"no pairs for {cams} in {root}/{split}")
+        from adapter.data.datasets import DataError
+
+        raise DataError(f"no pairs for {cams[0]}-{cams[1]} in {root}/{split}")
     return PairSet(torch.from_numpy(np.stack(im1)), torch.from_numpy(np.stack(im2)), np.asarray(frames))
 
 
@@ -165,16 +209,6 @@ def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> TeacherView:
         out = model(x.contiguous(memory_format=torch.channels_last))
     joints = out.joints.float()
     return TeacherView(joints - joints[:, :1], out.confidence.float(), out.heatmaps.float(), out.peaks.float())
-
-
-WEIGHTS_3D = ("teacher", "peak", "label")
-
-
-def check_weight_3d(kind: str) -> str:
-    """`kind` if it is one of WEIGHTS_3D, else a ValueError naming the choices."""
-    if kind not in WEIGHTS_3D:
-        raise ValueError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
-    return kind
 
 
 def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Tensor | None:
@@ -226,19 +260,57 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: flo
             t.copy_(s)
 
 
-def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) -> dict:
+LabelFn = Callable[[torch.Tensor, TeacherView, TeacherView, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""A pseudo-label function: (the batch's indices into the pairs (B,), the teacher on view 1,
+on view 2, the current R (3, 3) float64, x2 = R @ x1) -> labels (y1, y2), each (B, 21, 3)
+root-relative in the teacher's scale-free unit. The paper's is `paper_labels(cfg)`; a
+diagnosis may put others in (docs/results/diagnostics/in_domain_cell.py: oracle labels)."""
+
+
+def paper_labels(cfg: AdaptConfig) -> LabelFn:
+    """The paper's pseudo-labels with the config's switches: y = α ABM + (1 - α) RGR
+    (s2dhand.pseudo_labels) of the teacher's two views with the current R."""
+
+    def labels(index: torch.Tensor, v1: TeacherView, v2: TeacherView, r: torch.Tensor):
+        return s2dhand.pseudo_labels(v1.joints, v2.joints, v1.confidence, v2.confidence, r.float(),
+                                     alpha=cfg.alpha, beta=cfg.beta, use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
+                                     iters=cfg.rgr_iters, scale=cfg.scale)
+
+    return labels
+
+
+def freeze_batchnorm(model: torch.nn.Module) -> None:
+    """BatchNorm layers normalise with their stored statistics and never update them, while
+    the rest of `model` trains."""
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, *,
+          initial_rotation: np.ndarray | torch.Tensor | None = None, labels: LabelFn | None = None) -> dict:
     """Run the adaptation; returns the summary (also <out>/log.json). Writes the adapted model
-    to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt."""
+    to <out>/adapted.pt (teacher weights, learned R) and the resumable state to <out>/last.pt
+    (every `save_every` steps, at every epoch's end, and when stopped).
+
+    pairs: the unlabeled pairs, already in memory (else loaded from cfg.data). Injection
+    points for diagnoses, outside the config (a resumed state does not know them):
+    initial_rotation (3, 3), x2 = R0 @ x1, in place of the initialisation step; labels, a
+    `LabelFn` in place of the paper's pseudo-labels. Nothing is written before the pairs,
+    the checkpoint and the batch size have been found usable."""
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
+    per_epoch = steps_per_epoch(len(pairs), cfg.batch_size, "pairs")
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
     source_sha256 = file_sha256(cfg.checkpoint)
-    bone_mm = float(payload.get("reference_bone_mm", 80.0))
+    bone_mm = float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM))
+    labels = labels if labels is not None else paper_labels(cfg)
     student.to(memory_format=torch.channels_last)  # 25% faster bf16 convolutions here
     teacher = copy.deepcopy(student).eval()
     student.train()
+    if cfg.freeze_bn:
+        freeze_batchnorm(student)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     last = out / "last.pt"
     start_epoch, start_step, history, steps_log, elapsed = 0, 0, [], [], 0.0
@@ -252,93 +324,82 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None) 
         start_epoch, start_step = state["epoch"], state["step"]
         history, steps_log, elapsed = state["history"], state["steps_log"], state["elapsed_s"]
         print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
+    elif initial_rotation is not None:
+        r0 = torch.as_tensor(np.asarray(initial_rotation), dtype=torch.float64)
+        r = r0.clone()
+        print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
     else:
         t0 = time.perf_counter()
         r0 = initial_rotation_from(teacher, pairs, cfg.n_init, cfg.bf16).double()
         r = r0.clone()
         print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
               f"({time.perf_counter() - t0:.1f} s)")
+    out.mkdir(parents=True, exist_ok=True)
 
-    def save(epoch: int, step: int) -> None:
+    def save(epoch: int, step: int, elapsed: float) -> None:
         save_checkpoint(last, student, teacher=teacher.state_dict(), optimizer=opt.state_dict(),
                         rotation=r, rotation0=r0, epoch=epoch, step=step, history=history,
                         steps_log=steps_log, elapsed_s=elapsed, reference_bone_mm=bone_mm,
                         adapt_config=config_record(cfg), source_sha256=source_sha256)
 
-    steps_per_epoch = len(pairs) // cfg.batch_size
-    if steps_per_epoch == 0:
-        raise ValueError(f"{len(pairs)} pairs is less than one batch of {cfg.batch_size}")
-    print(f"adapt: {len(pairs)} pairs {cfg.cams[0]}-{cfg.cams[1]}, {cfg.epochs} epochs x {steps_per_epoch} "
+    def step_fn(epoch: int, step: int, index: torch.Tensor) -> dict:
+        nonlocal r
+        x1, x2 = pairs.batch(index)
+        # 1. teacher predicts both views
+        v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
+        j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
+        if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
+            raise TrainingError(f"the teacher's predictions are not finite at epoch {epoch}, step "
+                                f"{step}; {last} holds the last saved state")
+        # 2. pseudo-labels (ABM + RGR) with the current R
+        y1, y2 = labels(index, v1, v2, r)
+        w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
+        targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
+                               weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)
+        # 3. student step on both views
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            pred = student(torch.cat([x1, x2]).contiguous(memory_format=torch.channels_last))
+        terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets,
+                            cfg.loss_weights)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
+        # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
+        grads = [q.grad for q in student.parameters() if q.grad is not None]
+        finite = bool(torch.isfinite(terms.total) & torch.isfinite(torch.nn.utils.get_total_norm(grads)))
+        if finite:
+            opt.step()
+            # 4. teacher EMA; 5. R EMA on SO(3)
+            ema_update(teacher, student, cfg.teacher_momentum)
+            r = s2dhand.update_rotation(r, s2dhand.batch_rotation(j1.double(), j2.double()),
+                                        cfg.rotation_momentum).double()
+        shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
+        steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
+                          "loss": json_number(terms.total),
+                          "heatmap": json_number(terms.heatmap),
+                          "location": json_number(terms.location),
+                          "pseudo_shift_mm": shift,
+                          "view1_weight": float((c1 > c2).float().mean()),
+                          "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))})
+        return {"loss": f"{float(terms.total.detach()):.3f}", "drift": f"{steps_log[-1]['r_drift_deg']:.2f}°"}
+
+    def end_epoch(epoch: int, seconds: float) -> None:
+        epoch_steps = [s for s in steps_log if s["epoch"] == epoch]
+        ep = [s for s in epoch_steps if not s.get("skipped")]  # states from before skipping have no key
+        if not ep:
+            raise TrainingError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
+                                f"{last} holds the last saved state")
+        history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
+                        for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
+                        "r_drift_deg": ep[-1]["r_drift_deg"],
+                        "skipped_steps": len(epoch_steps) - len(ep)})
+
+    print(f"adapt: {len(pairs)} pairs {cfg.cams[0]}-{cfg.cams[1]}, {cfg.epochs} epochs x {per_epoch} "
           f"steps of {cfg.batch_size}, lr {cfg.lr}, alpha {cfg.alpha}, beta {cfg.beta}, "
           f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}")
-    stopped, steps_run = False, 0
-    with stop_on_signal() as flag:
-        for epoch in range(start_epoch, cfg.epochs):
-            batches = epoch_batches(len(pairs), cfg.batch_size, cfg.seed, epoch)
-            first = start_step if epoch == start_epoch else 0
-            bar = tqdm(range(first, steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                       file=sys.stdout, mininterval=2.0)
-            t0 = time.perf_counter()
-            for step in bar:
-                x1, x2 = pairs.batch(batches[step])
-                # 1. teacher predicts both views
-                v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
-                j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
-                if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
-                    raise FloatingPointError(f"the teacher's predictions are not finite at epoch {epoch}, step "
-                                             f"{step}; {last} holds the last saved state")
-                # 2. pseudo-labels (ABM + RGR) with the current R
-                y1, y2 = s2dhand.pseudo_labels(j1, j2, c1, c2, r.float(), alpha=cfg.alpha, beta=cfg.beta,
-                                               use_abm=cfg.use_abm, use_rgr=cfg.use_rgr,
-                                               iters=cfg.rgr_iters, scale=cfg.scale)
-                w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
-                targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
-                                       weight=None if w1 is None else torch.cat([w1, w2]))
-                # 3. student step on both views
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    pred = student(torch.cat([x1, x2]).contiguous(memory_format=torch.channels_last))
-                terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets)
-                opt.zero_grad(set_to_none=True)
-                terms.total.backward()
-                # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
-                # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
-                grads = [q.grad for q in student.parameters() if q.grad is not None]
-                finite = bool(torch.isfinite(terms.total) & torch.isfinite(torch.nn.utils.get_total_norm(grads)))
-                if finite:
-                    opt.step()
-                    # 4. teacher EMA; 5. R EMA on SO(3)
-                    ema_update(teacher, student, cfg.teacher_momentum)
-                    r = s2dhand.update_rotation(r, s2dhand.batch_rotation(j1.double(), j2.double()),
-                                                cfg.rotation_momentum).double()
-                shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
-                steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
-                                  "loss": json_number(terms.total),
-                                  "heatmap": json_number(terms.heatmap),
-                                  "location": json_number(terms.location),
-                                  "pseudo_shift_mm": shift,
-                                  "view1_weight": float((c1 > c2).float().mean()),
-                                  "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))})
-                bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}", drift=f"{steps_log[-1]['r_drift_deg']:.2f}°")
-                steps_run += 1
-                if flag["stop"] or steps_run == cfg.stop_after:
-                    elapsed += time.perf_counter() - t0
-                    save(epoch, step + 1)
-                    print(f"stopped: state saved to {last} (epoch {epoch}, step {step + 1}); --resume continues")
-                    stopped = True
-                    break
-            if stopped:
-                break
-            elapsed += time.perf_counter() - t0
-            epoch_steps = [s for s in steps_log if s["epoch"] == epoch]
-            ep = [s for s in epoch_steps if not s.get("skipped")]  # states from before skipping have no key
-            if not ep:
-                raise FloatingPointError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
-                                         f"{last} holds the last saved state")
-            history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
-                            for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
-                            "r_drift_deg": ep[-1]["r_drift_deg"],
-                            "skipped_steps": len(epoch_steps) - len(ep)})
-            save(epoch + 1, 0)
+    schedule = Schedule(len(pairs), cfg.batch_size, cfg.seed, cfg.epochs, start_epoch, start_step,
+                        cfg.stop_after, cfg.save_every)
+    stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save, elapsed, last)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
                "rotation0": r0.tolist(), "rotation": r.tolist(),
@@ -371,35 +432,9 @@ def pairs_fingerprint(pairs: PairSet) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m adapter adapt", description=__doc__.splitlines()[0])
-    d = AdaptConfig()
-    p.add_argument("--checkpoint", default=d.checkpoint)
-    p.add_argument("--data", default=d.data)
-    p.add_argument("--split", default=d.split)
-    p.add_argument("--cams", nargs=2, default=list(d.cams))
-    p.add_argument("--out", default=d.out)
-    p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--n-init", type=int, default=d.n_init)
-    p.add_argument("--limit", type=int, default=d.limit)
-    p.add_argument("--alpha", type=float, default=d.alpha)
-    p.add_argument("--beta", type=float, default=d.beta, help="1, 2.718..., or inf")
-    p.add_argument("--no-abm", dest="use_abm", action="store_false")
-    p.add_argument("--no-rgr", dest="use_rgr", action="store_false")
-    p.add_argument("--rgr-iters", type=int, default=d.rgr_iters)
-    p.add_argument("--scale", choices=["rms", "lsq", "bone"], default=d.scale,
-                   help="how view 2 is brought to view 1's scale before merging")
-    p.add_argument("--weight-3d", choices=WEIGHTS_3D, default=d.weight_3d,
-                   help="where the delta / location targets count (target_weights)")
-    p.add_argument("--no-bf16", dest="bf16", action="store_false")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--stop-after", type=int, default=0)
-    p.add_argument("--resume", action="store_true")
+    add_config_arguments(p, AdaptConfig)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     a = p.parse_args(argv)
-    cfg = AdaptConfig(checkpoint=a.checkpoint, data=a.data, split=a.split, cams=tuple(a.cams), out=a.out,
-                      epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, n_init=a.n_init, limit=a.limit,
-                      alpha=a.alpha, beta=a.beta, use_abm=a.use_abm, use_rgr=a.use_rgr,
-                      rgr_iters=a.rgr_iters, scale=a.scale, weight_3d=a.weight_3d, bf16=a.bf16, seed=a.seed,
-                      stop_after=a.stop_after)
+    cfg = config_from_args(AdaptConfig, a)
     print("config:", json.dumps(asdict(cfg), default=str))
     return 0 if adapt(cfg, resume=a.resume)["finished"] else 130

@@ -13,12 +13,11 @@ from typing import Any
 import torch
 
 from adapter.detnet import DetNet, DetNetConfig, check_state_dict
+from adapter.errors import CheckpointError
+
+__all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint"]
 
 FORMAT = "s2dhand-detnet/1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used: unreadable, foreign, or of the wrong trunk."""
 
 
 def file_sha256(path: str | Path) -> str:

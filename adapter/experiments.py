@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, StaleStateError, adapt, config_record, stored_config
+from adapter.adapt import AdaptConfig, adapt, config_record, stored_config
 from adapter.checkpoint import file_sha256, load_checkpoint
+from adapter.cli import add_config_arguments, config_from_args
+from adapter.errors import StaleStateError
 from adapter.evaluate import evaluate_pair, predict_split
 
 
@@ -47,6 +49,10 @@ VARIANTS: dict[str, dict[str, dict]] = {
 LABELS = {"none": "none", "abm": "ABM only", "rgr": "RGR only", "both": "ABM + RGR", "alpha0.3": "α 0.3",
           "alpha0.5": "α 0.5", "alpha0.7": "α 0.7", "alpha0.9": "α 0.9", "beta1": "β 1", "betae": "β e",
           "betainf": "β ∞", "n10": "N 10", "n100": "N 100", "n1000": "N 1000"}
+
+
+# AdaptConfig fields each cell sets itself (and stop_after: a cell runs to its end)
+_PER_CELL = ("checkpoint", "data", "split", "cams", "out", "stop_after")
 
 
 def pair_name(a: str, b: str) -> str:
@@ -173,20 +179,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--work", type=Path, default=Path("runs/experiments"),
                    help="where each cell's adaptation state and model go (not committed)")
-    p.add_argument("--epochs", type=int, default=1)
-    p.add_argument("--limit", type=int, default=0, help="adapt on the first N pairs only")
-    p.add_argument("--n-init", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=AdaptConfig.batch_size)
     p.add_argument("--pairs", nargs="*", default=None, help="only these pairs, e.g. top_left-top_right")
     p.add_argument("--variants", nargs="*", default=None, help="only these variants of the table")
     p.add_argument("--reuse", nargs="*", type=Path, default=[], help="cell folders of other tables to copy from")
+    # every adaptation setting, as `adapt` takes it (one epoch here by default); a variant
+    # overrides its own (VARIANTS); the cell says which pair, model and folders
+    add_config_arguments(p, AdaptConfig, skip=_PER_CELL, defaults={"epochs": 1})
     a = p.parse_args(argv)
     settings = dict(s.split("=", 1) for s in a.pretrained)
     for ck in settings.values():
         if not Path(ck).is_file():
             p.error(f"pre-trained checkpoint {ck} does not exist")
     digests = {s: file_sha256(ck) for s, ck in settings.items()}  # once: what a reusable cell must match
-    base = AdaptConfig(epochs=a.epochs, limit=a.limit, n_init=a.n_init, batch_size=a.batch_size)
+    base = config_from_args(AdaptConfig, a)
     variants = {k: v for k, v in VARIANTS[a.table].items() if a.variants is None or k in a.variants}
     cells_dir = a.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)

@@ -23,8 +23,18 @@ from handpose.crop import HEATMAP_SIZE, INPUT_SIZE
 from handpose.skeleton import PARENTS, REFERENCE_BONE, ROOT
 
 HEATMAP_SIGMA = 1.5  # in heatmap cells (4 crop px each)
-WEIGHTS = {"heatmap": 100.0, "delta": 1.0, "location": 10.0}
 _EPS = 1e-8
+
+
+class LossWeights(NamedTuple):
+    """The weights of the three loss terms; the reference's are `WEIGHTS`."""
+
+    heatmap: float
+    delta: float
+    location: float
+
+
+WEIGHTS = LossWeights(heatmap=100.0, delta=1.0, location=10.0)
 
 
 class Targets(NamedTuple):
@@ -83,20 +93,25 @@ def location_targets(joints: torch.Tensor, root: int = ROOT) -> torch.Tensor:
 
 def make_targets(joints: torch.Tensor, uv: torch.Tensor | None = None,
                  heatmaps: torch.Tensor | None = None, sigma: float = HEATMAP_SIGMA,
-                 weight: torch.Tensor | None = None) -> Targets:
+                 weight: torch.Tensor | None = None, bone_norm: bool = True) -> Targets:
     """DetNet targets from 3D joints (B, 21, 3) (camera frame, any unit) and either the 2D
     points uv (B, 21, 2) in crop px or ready heatmaps (B, 21, S, S) (adaptation uses the
-    teacher's heatmaps); weight (B, 21, S, S) for the delta / location terms, None: H*."""
+    teacher's heatmaps); weight (B, 21, S, S) for the delta / location terms, None: H*.
+    bone_norm=False: location targets root-relative as they are, not divided by the 0 -> 9
+    bone (a diagnosis of adaptation; DetNet's targets are normalised)."""
     if heatmaps is None:
         if uv is None:
             raise ValueError("make_targets needs uv or heatmaps")
         heatmaps = gaussian_heatmaps(uv, sigma=sigma)
-    return Targets(heatmaps, bone_directions(joints), location_targets(joints), weight)
+    location = location_targets(joints) if bone_norm else joints - joints[:, ROOT:ROOT + 1]
+    return Targets(heatmaps, bone_directions(joints), location, weight)
 
 
 def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Tensor,
-                targets: Targets) -> LossTerms:
-    """The DetNet loss of one batch. heatmaps (B, 21, S, S); delta, location (B, 21, 3, S, S)."""
+                targets: Targets, weights: LossWeights = WEIGHTS) -> LossTerms:
+    """The DetNet loss of one batch. heatmaps (B, 21, S, S); delta, location (B, 21, 3, S, S);
+    `weights` of the three terms (the reference's by default). The terms are returned
+    unweighted, the total weighted."""
     b = heatmaps.shape[0]
     h_star = targets.heatmaps
     # Σ_j ½ mean_{b,pixels}: mean over batch and pixels per joint, halved, summed over joints.
@@ -104,5 +119,5 @@ def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Ten
     weight = (h_star if targets.weight is None else targets.weight)[:, :, None]  # (B, 21, 1, S, S)
     dm = torch.linalg.vector_norm((delta - targets.delta[..., None, None]) * weight) / b
     lm = torch.linalg.vector_norm((location - targets.location[..., None, None]) * weight) / b
-    total = WEIGHTS["heatmap"] * hm + WEIGHTS["delta"] * dm + WEIGHTS["location"] * lm
+    total = weights.heatmap * hm + weights.delta * dm + weights.location * lm
     return LossTerms(total, hm, dm, lm)

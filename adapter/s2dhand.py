@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 _EPS = 1e-12
+SCALES = ("rms", "lsq", "bone")  # relative_scale's methods
 
 
 # --------------------------------------------------------------------------- helpers
@@ -181,7 +182,7 @@ def relative_scale(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, method: 
         la, lb = bone_length(a, REFERENCE_BONE), bone_length(b, REFERENCE_BONE)
         s = np.where((la > _EPS) & (lb > _EPS), la / np.maximum(lb, _EPS), 1.0)
     else:
-        raise ValueError(f"method must be 'rms', 'lsq' or 'bone', got {method!r}")
+        raise ValueError(f"method must be one of {SCALES}, got {method!r}")
     return _out(s, j1)
 
 

@@ -68,7 +68,7 @@ def pseudo_label_errors(a: CameraPredictions, b: CameraPredictions, r: np.ndarra
 
     abm = s2dhand.attention_merge(j1, j2, c1, c2, r_t, beta=beta)
     rgr = s2dhand.rotation_refine(j1, j2, r_t, iters=iters)
-    both = tuple(alpha * x + (1 - alpha) * y for x, y in zip(abm, rgr))
+    both = s2dhand.pseudo_labels(j1, j2, c1, c2, r_t, alpha=alpha, beta=beta, iters=iters)  # what adapt uses
     return {"teacher": err(j1, j2), "abm": err(*abm), "rgr": err(*rgr), "abm_rgr": err(*both)}
 
 

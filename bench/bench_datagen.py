@@ -1,7 +1,7 @@
 """Benchmark of the synthetic data generator: speed on N cores and occlusion per camera.
 
-    .venv/bin/python bench/bench_datagen.py                 # 2 workers, 200 source + 2 x 100 frames
-    .venv/bin/python bench/bench_datagen.py --source 400 --frames 200 --workers 2
+    .venv/bin/python -m bench.bench_datagen                 # 2 workers, 200 source + 2 x 100 frames
+    .venv/bin/python -m bench.bench_datagen --source 400 --frames 200 --workers 2
 
 Speed is measured on a small count and extrapolated (linearly; the generator has no
 per-set cost beyond the worker start-up, which the measurement includes) to the full
@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from adapter.data.rig import load_rig  # noqa: E402
 from adapter.data.synth import GENERATOR_VERSION, Config, generate  # noqa: E402

@@ -1,6 +1,6 @@
 """S2DHand pseudo-labels (adapter.s2dhand): speed of the batched RGR, and label quality.
 
-    .venv/bin/python bench/bench_pseudo_labels.py [--pairs 1000] [--batch 64] [--repeats 7]
+    .venv/bin/python -m bench.bench_pseudo_labels [--pairs 1000] [--batch 64] [--repeats 7]
 
 On simulated teacher predictions (an articulated hand in two views related by a known R,
 each view's non-root joints with 5-15 mm of error, a per-view scale error of ~3 % as from a
@@ -32,17 +32,12 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # per-core figures, and polite on a shared machine
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(ROOT))
 
 from scipy.optimize import minimize  # noqa: E402
 
@@ -266,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
                         ("rgr", "RGR", ".2f"), ("both", "ABM+RGR", ".2f"), ("abm_bone", "ABM bone", ".2f")])
 
     write_json("pseudo_labels.json", {
-        "command": "python bench/bench_pseudo_labels.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python -m bench.bench_pseudo_labels " + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": info, "load_at_end": [round(v, 2) for v in load_end], "torch_threads": 1,
         "simulation": {"pairs": args.pairs, "teacher_err_mm": [5, 15], "view_scale_sd": 0.03,
                        "R_true_deg": float(rotation_angle(R_TRUE)), "R0_err_deg": r0_err, "seed": args.seed},

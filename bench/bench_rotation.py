@@ -1,8 +1,8 @@
 """Relative rotation on real cameras: every estimate of handpose.rotation vs the calibration.
 
-    .venv/bin/python bench/bench_rotation.py [PATH.npz]
+    .venv/bin/python -m bench.bench_rotation [PATH.npz]
 
-PATH defaults to ../shared/data/multiview_real/mediapipe_4cams.npz beside the repo root
+PATH defaults to ../shared/data/multiview_real/mediapipe_4cams.npz beside the repo root ($S2DHAND_SHARED)
 (MediaPipe Hands predictions on four calibrated RealSense cameras; see its README). For each
 of the six camera pairs, the geodesic error in degrees against the calibrated rotation of:
 3D chordal mean (the paper's initialisation), 3D robust mean, 3D one-shot Kabsch, 2D
@@ -20,15 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(ROOT))
+from adapter.paths import shared_dir
+from bench.common import machine, print_table, write_json
+from handpose.geometry import rotation_angle
+from handpose.rotation import estimate_rotation
 
-from bench.common import machine, print_table, write_json  # noqa: E402
-from handpose.geometry import rotation_angle  # noqa: E402
-from handpose.rotation import estimate_rotation  # noqa: E402
-
-DEFAULT = ROOT.parent / "shared" / "data" / "multiview_real" / "mediapipe_4cams.npz"
+DEFAULT = shared_dir() / "data" / "multiview_real" / "mediapipe_4cams.npz"
 ESTIMATES = ("3d_chordal", "3d_robust", "3d_kabsch_all", "2d_epipolar", "combined", "combined_sync")
 
 

@@ -116,3 +116,42 @@ if __name__ == "__main__":  # record the fixture: PYTHONPATH=. python tests/test
     with tempfile.TemporaryDirectory() as d:
         FIXTURE.write_text(json.dumps(run_tiny(Path(d)), indent=1) + "\n")
     print(f"wrote {FIXTURE}", file=sys.stderr)
+
+
+def test_a_periodic_save_resumes_mid_epoch_bit_for_bit(tmp_path):
+    """save_every: a run cut between saves (here: the data source fails at the third step)
+    resumes from the last periodic save, mid-epoch, and ends with the uninterrupted run's
+    log, model and R."""
+    from adapter.adapt import PairSet, adapt
+    from adapter.training import epoch_batches
+
+    seed0_model(tmp_path / "seed0.pt")
+    pairs = dot_pairs(12)  # 3 steps of 4
+
+    def cfg(name):
+        return tiny_config(tmp_path, out=str(tmp_path / name), epochs=1, save_every=1)
+
+    full = adapt(cfg("full"), pairs=pairs)
+    third = epoch_batches(12, 4, 0, 0)[2]
+
+    class CutAtTheThirdStep(PairSet):
+        def batch(self, index):
+            if torch.equal(index, third):
+                raise KeyboardInterrupt("the power went")
+            return super().batch(index)
+
+    with pytest.raises(KeyboardInterrupt):
+        adapt(cfg("cut"), pairs=CutAtTheThirdStep(pairs.images1, pairs.images2, pairs.frames))
+    state = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
+    assert (state["epoch"], state["step"]) == (0, 2) and not (tmp_path / "cut" / "log.json").exists()
+    resumed = adapt(cfg("cut"), resume=True, pairs=pairs)
+    logs = [json.loads((tmp_path / name / "log.json").read_text()) for name in ("full", "cut")]
+    for log in logs:
+        for key in ("adapt_seconds", "checkpoint"):
+            log.pop(key)
+        log["config"].pop("out")
+    assert logs[0] == logs[1] and len(logs[0]["steps"]) == 3
+    a, b = (torch.load(s["checkpoint"], weights_only=True) for s in (full, resumed))
+    for key, t in a["state_dict"].items():
+        assert torch.equal(t, b["state_dict"][key]), key
+    assert torch.equal(a["rotation"], b["rotation"])

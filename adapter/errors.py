@@ -1,0 +1,38 @@
+"""The adapter's own error types: bad input a user can fix (a file, a setting, a data set),
+as opposed to a bug. `python -m adapter` turns every one of them into one line
+`error: ...` on stderr and exit status 1 (adapter/__main__.py); anything else keeps its
+traceback. Messages name the file or setting and say what to do.
+
+The data loaders' `DataError` is kept with them (adapter.data.datasets) and is one of
+these too (`user_errors`)."""
+
+from __future__ import annotations
+
+
+class AdapterError(ValueError):
+    """Base of the adapter's user-facing errors (a ValueError: bad input, not a bug)."""
+
+
+class CheckpointError(AdapterError):
+    """A checkpoint file that cannot be used: unreadable, foreign, or of the wrong trunk."""
+
+
+class ConfigError(AdapterError):
+    """A setting out of range, or settings that do not fit the data (fewer items than a batch)."""
+
+
+class StaleStateError(AdapterError):
+    """A resumable state in --out that was made from another pre-trained model or config."""
+
+
+class TrainingError(AdapterError, FloatingPointError):
+    """A run that cannot go on: non-finite predictions, or an epoch without one finite step.
+    The last saved state is named in the message."""
+
+
+def user_errors() -> tuple[type[Exception], ...]:
+    """The exception types the command line reports as one line: these and the loaders'
+    DataError (imported here, not at module level, so that this module stays import-free)."""
+    from adapter.data.datasets import DataError
+
+    return AdapterError, DataError
