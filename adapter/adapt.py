@@ -397,8 +397,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     print(f"adapt: {len(pairs)} pairs {cfg.cams[0]}-{cfg.cams[1]}, {cfg.epochs} epochs x {per_epoch} "
           f"steps of {cfg.batch_size}, lr {cfg.lr}, alpha {cfg.alpha}, beta {cfg.beta}, "
           f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}")
-    schedule = Schedule(len(pairs), cfg.batch_size, cfg.seed, cfg.epochs, start_epoch, start_step,
-                        cfg.stop_after, cfg.save_every)
+    schedule = Schedule.of(cfg, len(pairs), start_epoch, start_step)
     stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save, elapsed, last)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,

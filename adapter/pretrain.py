@@ -187,8 +187,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     print(f"pretrain: {len(crops)} crops, {cfg.trunk} trunk, {cfg.epochs} epochs x {per_epoch} "
           f"steps of {cfg.batch_size}, lr {cfg.lr}, bf16 {cfg.bf16}, augment {cfg.augment}, "
           f"threads {torch.get_num_threads()}")
-    schedule = Schedule(len(crops), cfg.batch_size, cfg.seed, cfg.epochs, start_epoch, start_step,
-                        cfg.stop_after, cfg.save_every)
+    schedule = Schedule.of(cfg, len(crops), start_epoch, start_step)
     stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save_state, elapsed, last)
     summary = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(crops), "history": history,
                "train_seconds": elapsed, "reference_bone_mm": bone_mm, "finished": not stopped}

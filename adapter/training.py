@@ -70,6 +70,13 @@ class Schedule:
     stop_after: int = 0
     save_every: int = 0
 
+    @classmethod
+    def of(cls, cfg, n_items: int, start_epoch: int = 0, start_step: int = 0) -> "Schedule":
+        """The schedule of a training config (any with batch_size, seed, epochs, stop_after,
+        save_every: AdaptConfig, PretrainConfig) over `n_items`, from a resumed position."""
+        return cls(n_items, cfg.batch_size, cfg.seed, cfg.epochs, start_epoch, start_step, cfg.stop_after,
+                   cfg.save_every)
+
 
 StepFn = Callable[[int, int, torch.Tensor], dict]  # (epoch, step, batch index) -> progress-bar fields
 EpochEndFn = Callable[[int, float], None]  # (epoch, its seconds)

@@ -241,3 +241,43 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
     model, payload = load_checkpoint(summary["checkpoint"])
     assert all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
     assert np.isfinite(payload["rotation"].numpy()).all()
+
+
+def test_the_in_domain_diagnosis_changes_settings_not_code(tiny_sets, tiny_model, tmp_path):
+    """docs/results/diagnostics/in_domain_cell.py is a thin caller of adapt: the true R as R0,
+    oracle labels, frozen BatchNorm, one loss term, no bone normalisation, all through
+    adapt's settings and injection points, and the adapter's functions stay its own."""
+    import importlib.util
+
+    import torch
+
+    import adapter.adapt as A
+    import adapter.loss as L
+    from adapter.checkpoint import load_checkpoint
+    from adapter.evaluate import predict_split, true_rotation
+
+    path = Path(__file__).resolve().parent.parent / "docs" / "results" / "diagnostics" / "in_domain_cell.py"
+    spec = importlib.util.spec_from_file_location("in_domain_cell", path)
+    cell = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cell)
+    before = (A.s2dhand.pseudo_labels, L.location_targets, L.WEIGHTS, torch.nn.BatchNorm2d.train)
+    cams = ["top_left", "bottom_left"]
+    args = ["--checkpoint", str(tiny_model), "--data", str(tiny_sets / "h1"), "--cams", *cams, "--oracle-r0",
+            "--oracle-fraction", "1", "--frozen-bn", "--only", "3d", "--no-bone-norm", "--fp32", "--limit", "0",
+            "--batch-size", "8", "--rgr-iters", "2", "--n-init", "30",
+            "--out-dir", str(tmp_path / "results"), "--work", str(tmp_path / "work")]
+    assert cell.main(args) == 0
+    assert (A.s2dhand.pseudo_labels, L.location_targets, L.WEIGHTS, torch.nn.BatchNorm2d.train) == before
+    name = ("detnet_light_top_left-bottom_left_oracle_r0_frozen_bn_only_3d_no_bone_norm_oracle1_fp32_1ep_0"
+            "_8batch_size_2rgr_iters_30n_init")
+    result = json.loads((tmp_path / "results" / f"{name}.json").read_text())
+    assert result["baseline"]["frames"] == 10 and "dual_m_learned_r" in result["s2dhand"]
+    log = json.loads((tmp_path / "work" / name / "log.json").read_text())
+    c = log["config"]
+    assert (c["freeze_bn"], c["bone_norm"], c["loss_heatmap"], c["bf16"]) == (True, False, 0.0, False)
+    p = predict_split(load_checkpoint(tiny_model)[0], tiny_sets / "h1", "test", cameras=cams)
+    np.testing.assert_allclose(log["rotation0"], true_rotation(p[cams[0]], p[cams[1]]), atol=1e-12)
+    # BatchNorm frozen: the adapted model keeps the pre-trained statistics
+    pre, adapted = load_checkpoint(tiny_model)[0].state_dict(), load_checkpoint(log["checkpoint"])[0].state_dict()
+    stats = [k for k in pre if k.endswith("running_mean")]
+    assert stats and all(torch.equal(pre[k], adapted[k]) for k in stats)
