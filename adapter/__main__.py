@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return module.main(argv[1:])
     except user_errors() as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print("error: " + " ".join(str(exc).split()), file=sys.stderr)  # one line, whatever the message
         return 1
 
 

@@ -16,6 +16,11 @@ R starts from the initialisation step on the first N pairs (N = 1000, the paper'
 convergence). No labels, boxes, visibility or hand side are read: the pair loader is opened
 with labels=False and has none to give. The adapted model is the teacher (the smoothed
 weights the pseudo-labels came from; the student is kept in the state for resuming).
+
+Every setting is a field of `AdaptConfig`, and its command-line option is built from it
+(adapter.cli). The epoch loop around the step (resume, SIGTERM, saves every `save_every`
+steps and at epoch ends) is adapter.training's, shared with pre-training. A diagnosis can
+put in its own initial R or pseudo-label function (`adapt(..., initial_rotation=, labels=)`).
 """
 
 from __future__ import annotations

@@ -15,18 +15,22 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from adapter.cli import setting
+
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    zoom: tuple[float, float] = (0.85, 1.2)
-    rotation_deg: float = 30.0
-    shift_px: float = 10.0
-    contrast: tuple[float, float] = (0.6, 1.4)
-    brightness: float = 0.12
-    gain: float = 0.12
-    grayscale_p: float = 0.4
-    blur_p: float = 0.3
-    noise_max: float = 0.04
+    """The augmentation's ranges (pre-training's `--aug-*` options)."""
+
+    zoom: tuple[float, float] = setting((0.85, 1.2), "zoom factor range")
+    rotation_deg: float = setting(30.0, "in-plane rotation, ± degrees")
+    shift_px: float = setting(10.0, "translation, ± crop px")
+    contrast: tuple[float, float] = setting((0.6, 1.4), "contrast factor range")
+    brightness: float = setting(0.12, "brightness shift, ± (input range 1)")
+    gain: float = setting(0.12, "per-channel gain (colour cast), ± fraction")
+    grayscale_p: float = setting(0.4, "probability of a grayscale crop")
+    blur_p: float = setting(0.3, "probability of a blur")
+    noise_max: float = setting(0.04, "largest sensor-noise standard deviation")
 
 
 def _uniform(g: torch.Generator, n: int, lo: float, hi: float) -> torch.Tensor:

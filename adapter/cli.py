@@ -89,14 +89,19 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: It
         raise TypeError(f"{cls.__name__} has no option for {sorted(defaults)}")
 
 
-def config_from_args(cls: type[T], args: argparse.Namespace, **overrides: Any) -> T:
+def config_from_args(cls: type[T], args: argparse.Namespace, *, skip: Iterable[str] = (), **overrides: Any) -> T:
     """The config `cls` from a namespace `add_config_arguments` filled (lists back to
-    tuples, nested configs rebuilt); `overrides` give the fields the command skipped."""
+    tuples, nested configs rebuilt); `skip`: the fields it was told to skip, which keep
+    their defaults (the command's own options of the same name are not read), unless
+    `overrides` gives them."""
     hints = typing.get_type_hints(cls)
     values: dict[str, Any] = {}
+    skip = set(skip)
     for f in dataclasses.fields(cls):
         if f.name in overrides:
             values[f.name] = overrides[f.name]
+            continue
+        if f.name in skip:
             continue
         kind = hints[f.name]
         if dataclasses.is_dataclass(kind):

@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(ck).is_file():
             p.error(f"pre-trained checkpoint {ck} does not exist")
     digests = {s: file_sha256(ck) for s, ck in settings.items()}  # once: what a reusable cell must match
-    base = config_from_args(AdaptConfig, a)
+    base = config_from_args(AdaptConfig, a, skip=_PER_CELL)
     variants = {k: v for k, v in VARIANTS[a.table].items() if a.variants is None or k in a.variants}
     cells_dir = a.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
