@@ -4,9 +4,11 @@ that reach the run from the command line (the options are built from the configs
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,15 +18,18 @@ import torch
 
 from adapter.__main__ import COMMANDS
 from adapter.__main__ import main as adapter_cli
+from adapter.cli import add_config_arguments, config_from_args, setting
 from test_adapt_log import dot_pairs, seed0_model
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    return err[0]
+    """The one `error:` line on stderr (a progress bar may stand before it), no traceback."""
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1 and "Traceback" not in err and err.rstrip().endswith(lines[0]), err
+    return lines[0]
 
 
 def test_a_corrupt_checkpoint_is_one_line_and_exit_1_in_a_real_process(tmp_path):
@@ -126,24 +131,22 @@ def test_experiments_take_every_adaptation_setting(capsys):
     assert "--stop-after" not in text  # a cell runs to its end
 
 
+@dataclass(frozen=True)
+class _Inner:
+    gain: tuple[float, float] = (0.5, 2.0)
+
+
+@dataclass(frozen=True)
+class _Config:
+    roots: tuple[str, ...] = setting(("a",), "roots")
+    use_thing: bool = setting(True, "a switch", flag="thing")
+    rate: float = setting(np.inf, "a rate")
+    kind: str = setting("x", "a choice", choices=("x", "y"))
+    inner: _Inner = setting(default_factory=_Inner, prefix="in")
+
+
 def test_config_options_follow_the_dataclass():
-    import argparse
-    from dataclasses import dataclass
-
-    from adapter.cli import add_config_arguments, config_from_args, setting
-
-    @dataclass(frozen=True)
-    class Inner:
-        gain: tuple[float, float] = (0.5, 2.0)
-
-    @dataclass(frozen=True)
-    class Config:
-        roots: tuple[str, ...] = setting(("a",), "roots")
-        use_thing: bool = setting(True, "a switch", flag="thing")
-        rate: float = setting(np.inf, "a rate")
-        kind: str = setting("x", "a choice", choices=("x", "y"))
-        inner: Inner = setting(default_factory=Inner, prefix="in")
-
+    Config, Inner = _Config, _Inner
     p = argparse.ArgumentParser()
     add_config_arguments(p, Config, defaults={"rate": 2.0})
     assert config_from_args(Config, p.parse_args([])) == Config(rate=2.0)
