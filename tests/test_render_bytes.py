@@ -70,9 +70,13 @@ def raycast_digest() -> dict[str, str]:
     joints = scene.joints @ cam.R.T + cam.t
     uv = joints[:, :2] / joints[:, 2:3] * np.diag(cam.K)[:2] + cam.K[:2, 2]
     rd = crop_rays(crop_intrinsics(cam.K, box_to_affine(square_box(uv, 1.3), 48)), 48)
-    out = {}
-    for name, cull in (("culled", True), ("exhaustive", False)):
-        out[f"raycast:{name}"] = _sha(*raycast(prims, rd, cull=cull))
+    t, idx, normal = raycast(prims, rd)
+    out = {"raycast:culled": _sha(t, idx, normal)}
+    # The exhaustive cast is compared to the micrometre: it is the same algebra in another
+    # order of floating-point operations; which of two primitives sharing a sphere "wins"
+    # a tie is not part of its contract, so only distance and normal are compared.
+    t, _, normal = raycast(prims, rd, cull=False)
+    out["raycast:exhaustive"] = _sha(np.round(t, 6), np.round(normal, 9))
     out["occlusion"] = _sha(occlusion(prims, joints, scene.radii))
     return out
 
