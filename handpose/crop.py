@@ -105,5 +105,7 @@ def full_image_box(height: int, width: int) -> np.ndarray:
     stretched). The service and the adapter's folder-of-pairs loader share this rule, so a
     job adapts on the same crops that serving sees."""
     side = float(max(height, width))
-    cx, cy = width / 2.0, height / 2.0
+    # Pixel-centre convention: the image spans [-0.5, width - 0.5] x [-0.5, height - 0.5],
+    # so a crop-sized image maps onto the crop pixel for pixel (no half-pixel resampling).
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     return np.array([cx - side / 2.0, cy - side / 2.0, cx + side / 2.0, cy + side / 2.0])

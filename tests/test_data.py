@@ -10,9 +10,11 @@ import pytest
 
 from adapter.data import hand_model as hm
 from adapter.data.__main__ import main as cli
-from adapter.data.render import (Primitives, apply_affine, crop_intrinsics, hand_primitives,
-                                 occlusion, raycast)
+from adapter.data.crops import crop_intrinsics
+from adapter.data.hand_surface import hand_primitives, occlusion
+from adapter.data.raycast import Primitives, raycast
 from adapter.data.rig import RigError, load_rig, parse_rig
+from handpose.crop import apply_affine
 from handpose.geometry import rotation_angle, wrist_align
 
 RIGS = Path(__file__).resolve().parents[1] / "rigs"

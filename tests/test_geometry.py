@@ -133,8 +133,10 @@ def test_fuse_maps_view2_into_view1_and_back(rng):
 def test_full_image_box_is_the_centred_square_holding_the_whole_image():
     from handpose.crop import crop_image, full_image_box
 
-    np.testing.assert_allclose(full_image_box(128, 128), [0, 0, 128, 128])
-    np.testing.assert_allclose(full_image_box(100, 200), [0, -50, 200, 150])
+    np.testing.assert_allclose(full_image_box(128, 128), [-0.5, -0.5, 127.5, 127.5])
+    np.testing.assert_allclose(full_image_box(100, 200), [-0.5, -50.5, 199.5, 149.5])
+    crop_sized = np.random.default_rng(0).integers(0, 256, (128, 128, 3), dtype=np.uint8)
+    assert np.array_equal(crop_image(crop_sized, full_image_box(128, 128))[0], crop_sized)
     image = np.full((100, 200), 255, np.uint8)
     crop, _ = crop_image(image, full_image_box(*image.shape))
     assert crop.shape == (128, 128)

@@ -58,7 +58,9 @@ def tree_digest(root: Path) -> dict[str, str]:
 
 def raycast_digest() -> dict[str, str]:
     """Ray casts of one sampled scene, culled and exhaustive, and its occlusion labels."""
-    from adapter.data.render import crop_intrinsics, crop_rays, occlusion, raycast
+    from adapter.data.crops import crop_intrinsics, crop_rays
+    from adapter.data.hand_surface import occlusion
+    from adapter.data.raycast import raycast
     from adapter.data.rig import load_rig
     from adapter.data.scenes import sample_headset_scene
     from handpose.crop import box_to_affine, square_box

@@ -6,7 +6,8 @@ Joint order and units follow DESIGN.md (0 wrist; 1-4 thumb MCP..tip; 5-8 index; 
 The *hand frame* (used by every function here that says "hand frame"): origin at the wrist;
 +Y from the wrist to the middle MCP; +Z the palm normal on the palmar side (the side the
 fingers flex toward); +X = Y x Z, toward the thumb for a right hand. A right hand is
-right-handed in this frame; a left hand is its mirror image (x -> -x), see `mirror_hand`.
+right-handed in this frame; a left hand is its mirror image (x -> -x,
+`handpose.skeleton.mirror_joints`).
 
 Poses come from two sources, mixed by `sample_pose`:
 (a) forward kinematics of random joint angles inside anatomical limits (MCP flexion and
@@ -26,7 +27,7 @@ import numpy as np
 
 from adapter.paths import STB_DIR
 from handpose.geometry import axis_angle_to_matrix
-from handpose.skeleton import NUM_JOINTS, PARENTS
+from handpose.skeleton import NUM_JOINTS, PARENTS, mirror_joints
 
 # ---------------------------------------------------------------------------------------
 # Shared data
@@ -50,8 +51,7 @@ def stb_to_project(hand_para: np.ndarray) -> np.ndarray:
     j = np.asarray(hand_para, dtype=np.float64).transpose(2, 1, 0)  # (F, 21, 3)
     out = j[:, STB_TO_PROJECT].copy()
     out[:, 0] = 2.0 * j[:, 0] - j[:, 9]
-    out[..., 0] = -out[..., 0]
-    return out
+    return mirror_joints(out)
 
 
 @functools.lru_cache(maxsize=2)
@@ -103,13 +103,6 @@ def canonicalise(joints: np.ndarray) -> np.ndarray:
     j = np.asarray(joints, dtype=np.float64)
     axes = hand_frame(j)
     return np.einsum("...ji,...kj->...ki", axes, j - j[..., :1, :])
-
-
-def mirror_hand(joints: np.ndarray) -> np.ndarray:
-    """Right hand in the hand frame -> the left hand (mirror image, x negated)."""
-    out = np.array(joints, dtype=np.float64)
-    out[..., 0] = -out[..., 0]
-    return out
 
 
 # ---------------------------------------------------------------------------------------

@@ -13,12 +13,15 @@ from __future__ import annotations
 import numpy as np
 
 from handpose.geometry import axis_angle_to_matrix
+from handpose.skeleton import mirror_joints
 
-from .hand_model import (HandShape, egocentric_orientation, egocentric_position, mirror_hand,
+from .hand_model import (HandShape, egocentric_orientation, egocentric_position,
                          place, random_rotation, sample_pose, sample_shape)
-from .render import (OBJECT, SLEEVE, FOREARM, Primitives, Scene, hand_primitives,
-                     sample_appearance)
+from .hand_surface import hand_primitives
+from .raycast import FOREARM, OBJECT, SLEEVE, Primitives
+from .render import Scene
 from .rig import Rig, ypr_to_matrix
+from .shading import sample_appearance
 
 SOURCE_IMAGE_SIZE = (640, 480)
 
@@ -101,7 +104,7 @@ def sample_headset_scene(rng: np.random.Generator, rig: Rig, side: str = "right"
     for _ in range(4):  # a pose that no placement fits (rare) is redrawn
         hand, kind = sample_pose(rng, shape, stb_fraction)
         if side == "left":
-            hand = mirror_hand(hand)
+            hand = mirror_joints(hand)
         for _ in range(tries):
             n = 32
             axes = egocentric_orientation(rng, n, side)
@@ -158,7 +161,7 @@ def sample_source_scene(rng: np.random.Generator, side: str, stb_fraction: float
     for _ in range(4):
         hand, kind = sample_pose(rng, shape, stb_fraction)
         if side == "left":
-            hand = mirror_hand(hand)
+            hand = mirror_joints(hand)
         for _ in range(tries):
             n = 32
             if ego:
