@@ -261,6 +261,58 @@ def test_folder_pairs(tmp_path):
         FolderPairDataset(tmp_path)[1]
 
 
+def _pair_folder(root: Path, names, shape=(90, 120, 3)) -> Path:
+    for v in ("view1", "view2"):
+        (root / v).mkdir(exist_ok=True)
+        for name in names:
+            cv2.imwrite(str(root / v / f"{name}.png"), np.full(shape, 100, np.uint8))
+    return root
+
+
+def test_folder_pairs_skip_unusable_pairs_up_to_a_limit(tmp_path):
+    root = _pair_folder(tmp_path, [f"{i:06d}" for i in range(20)])
+    cv2.imwrite(str(root / "view1" / "lonely.png"), np.zeros((8, 8), np.uint8))
+    (root / "view2" / "000005.png").write_bytes(b"junk")  # undecodable
+    ds = FolderPairDataset(root, max_skipped=0.1)  # 2 of 21 pairs unusable: allowed
+    assert len(ds) == 19 and "000005" not in ds.names and "lonely" not in ds.names
+    assert [s.name for s in ds.skipped] == ["000005", "lonely"]
+    assert ds.skipped[0].path == root / "view2" / "000005.png"
+    assert "cannot decode" in ds.skipped[0].reason and "has no partner" in ds.skipped[1].reason
+    assert [ds[i]["name"] for i in range(len(ds))] == ds.names
+    with pytest.raises(DataError, match=r"2 of 21 pairs .*max_skipped=0.05 .*000005.png") as e:
+        FolderPairDataset(root)  # the default allows 5 %
+    assert "\n" not in str(e.value)
+    with pytest.raises(DataError, match="1 of 20 pairs"):
+        (root / "view1" / "lonely.png").unlink()
+        FolderPairDataset(root, max_skipped=0)
+    for name in ds.names:
+        (root / "view2" / f"{name}.png").unlink()
+    with pytest.raises(DataError, match="20 of 20 pairs"):  # nothing usable, whatever the limit
+        FolderPairDataset(root, max_skipped=1.0)
+
+
+def test_unboxed_views_are_padded_square_not_stretched(tmp_path):
+    """Without a box a view's crop is handpose.crop.full_image_box cut by crop_image, the
+    service's rule: a wide image keeps its aspect (black above and below), and a
+    crop-sized image reaches the network pixel for pixel."""
+    from handpose.crop import normalise_image
+
+    root = _pair_folder(tmp_path, ["wide"], shape=(60, 120, 3))
+    crop = np.random.default_rng(1).integers(0, 256, (128, 128, 3), dtype=np.uint8)
+    cv2.imwrite(str(root / "view1" / "crop.png"), crop[..., ::-1])  # RGB stored as BGR
+    cv2.imwrite(str(root / "view2" / "crop.png"), crop[..., ::-1])
+    ds = FolderPairDataset(root)
+    wide = ds[ds.names.index("wide")]["image1"]
+    assert torch.all(wide[:, :28] == -0.5) and torch.all(wide[:, 100:] == -0.5)
+    assert torch.allclose(wide[:, 34:94, 1:127], torch.tensor(100 / 255 - 0.5))
+    same = ds[ds.names.index("crop")]["image2"]
+    assert torch.equal(same, torch.from_numpy(normalise_image(crop)))
+    v1 = _video(tmp_path / "a.avi", 2, 200)  # 64x48 frames
+    frame = next(iter(VideoPairDataset(v1, v1)))["image1"]
+    assert torch.all(frame[:, :12] == -0.5) and torch.all(frame[:, 116:] == -0.5)
+    assert frame[:, 20:108, 1:127].min() > 0.2
+
+
 def _video(path: Path, frames: int, value: int) -> Path:
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
     assert w.isOpened()

@@ -98,8 +98,8 @@ class FolderPairDataset(Dataset):
         if len(self.skipped) > max_skipped * total or not self.names:
             first = self.skipped[0]
             raise DataError(f"{len(self.skipped)} of {total} pairs in {self.root} cannot be "
-                            f"used (max_skipped {max_skipped:g} of them); first: "
-                            f"{first.reason}")
+                            f"used, more than max_skipped={max_skipped:g} allows (fix or "
+                            f"remove them); first: {first.reason}")
 
     def __len__(self) -> int:
         return len(self.names)
