@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-quick bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The inner loop: everything but the tests marked slow.
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m 'not slow'
 
 bench: $(STAMP)
 	$(PY) -m bench.bench_detnet

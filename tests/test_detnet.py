@@ -11,6 +11,10 @@ from adapter.detnet import (FAITHFUL, LIGHT, DetNet, build_detnet, count_macs,
 from adapter.paths import shared_dir
 
 SHAPES = shared_dir() / "data" / "reference_checkpoint" / "detnet_state_dict_shapes.json"
+# The published checkpoints' layout is development data (../shared, or $S2DHAND_SHARED); a
+# clone without it skips the tests that build a reference state dict from it.
+needs_shapes = pytest.mark.skipif(not SHAPES.is_file(),
+                                  reason=f"development data missing: {SHAPES}")
 
 
 def _reference_state(generator: torch.Generator) -> "OrderedDict[str, torch.Tensor]":
@@ -64,6 +68,7 @@ def test_read_joints_takes_location_at_heatmap_argmax():
     assert peaks[0, 4].tolist() == [(5 * 4 + 1) % 32, 12]
 
 
+@needs_shapes
 @pytest.mark.parametrize("prefix", ["", "module."])
 def test_reference_state_dict_loads_strictly(prefix):
     state = _reference_state(torch.Generator().manual_seed(0))
@@ -74,6 +79,7 @@ def test_reference_state_dict_loads_strictly(prefix):
         torch.testing.assert_close(loaded[key], state[key])
 
 
+@needs_shapes
 def test_reference_file_round_trip(tmp_path):
     state = _reference_state(torch.Generator().manual_seed(1))
     path = tmp_path / "ckp_detnet_37.pth"
@@ -84,6 +90,7 @@ def test_reference_file_round_trip(tmp_path):
     assert torch.isfinite(out.joints).all()
 
 
+@needs_shapes
 def test_wrong_shape_is_refused_naming_the_first_bad_key():
     state = _reference_state(torch.Generator().manual_seed(0))
     state["resnet50.block2.1.conv2.weight"] = torch.zeros(128, 128, 1, 1)
@@ -92,6 +99,7 @@ def test_wrong_shape_is_refused_naming_the_first_bad_key():
         load_reference_state_dict(state)
 
 
+@needs_shapes
 def test_missing_and_unexpected_keys_are_refused():
     state = _reference_state(torch.Generator().manual_seed(0))
     del state["dmap_0.project.1.bias"]
