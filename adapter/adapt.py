@@ -36,14 +36,15 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from adapter import s2dhand
 from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
 from adapter.cli import add_config_arguments, config_from_args, setting
+from adapter.data.pairs import MAX_SKIPPED
 from adapter.detnet import DetNet
 from adapter.errors import ConfigError, StaleStateError, TrainingError
 from adapter.loss import WEIGHTS, LossWeights, cell_gaussians, detnet_loss, make_targets
+from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
 from adapter.training import Schedule, run_epochs, steps_per_epoch
 from handpose.geometry import rotation_angle
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
@@ -80,6 +81,8 @@ class AdaptConfig:
     rotation_momentum: float = setting(0.999, "R update η: R <- mean_SO(3)(η R, (1 - η) batch R)")
     n_init: int = setting(1000, "pairs the initial R is averaged over")
     limit: int = setting(0, "adapt on the first N pairs only (0: all)")
+    max_skipped: float = setting(MAX_SKIPPED, "share of a folder's pairs that may be unusable (no partner, "
+                                 "unreadable: skipped and listed in the log) before the run is refused")
     alpha: float = setting(0.7, "pseudo-label blend: α ABM + (1 - α) RGR")
     beta: float = setting(math.inf, "ABM attention base: 1 (average), 2.718... (softmax) or inf (most confident)")
     use_abm: bool = setting(True, "attention-based merging", flag="abm")
@@ -104,7 +107,7 @@ class AdaptConfig:
         check_weight_3d(self.weight_3d)
         if self.scale not in s2dhand.SCALES:
             raise ConfigError(f"scale must be one of {s2dhand.SCALES}, got {self.scale!r}")
-        for name in ("alpha", "teacher_momentum", "rotation_momentum"):
+        for name in ("alpha", "teacher_momentum", "rotation_momentum", "max_skipped"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.beta > 0:
@@ -127,7 +130,8 @@ def config_record(cfg: AdaptConfig) -> dict:
 
 
 # Settings added after runs were first recorded; their defaults are how every run behaved before.
-_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every")
+_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
+          "max_skipped")
 _BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")
@@ -153,49 +157,6 @@ def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Pat
         diff = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
         raise StaleStateError(f"{path} was made with other settings ({', '.join(diff)}); "
                               "delete it or choose another --out")
-
-
-@dataclass
-class PairSet:
-    """Unlabeled pairs in memory: images1, images2 (N, 3, S, S) uint8; frame ids (N,)."""
-
-    images1: torch.Tensor
-    images2: torch.Tensor
-    frames: np.ndarray
-
-    def __len__(self) -> int:
-        return self.images1.shape[0]
-
-    def batch(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return (self.images1[index].float() / 255.0 - 0.5, self.images2[index].float() / 255.0 - 0.5)
-
-
-def open_pairs(root: str, split: str, cams: tuple[str, str]):
-    """The unlabeled pair loader for `root`: a generated headset set (its `split`, cameras
-    `cams`, opened with labels=False) or a plain folder of pairs (view1/NAME.png beside
-    view2/NAME.png, hand crops). Either way no label is ever read."""
-    from adapter.data.datasets import FolderPairDataset, PairDataset
-
-    if (Path(root) / "view1").is_dir():
-        return FolderPairDataset(root)
-    return PairDataset(root, split, cams[0], cams[1], labels=False)
-
-
-def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0) -> PairSet:
-    """Decode the unlabeled pairs of one camera pair into memory."""
-    ds = open_pairs(root, split, cams)
-    n = len(ds) if not limit else min(limit, len(ds))
-    im1, im2, frames = [], [], []
-    for i in tqdm(range(n), desc=f"loading pairs {cams[0]}-{cams[1]}", unit="pair", leave=False):
-        item = ds[i]
-        im1.append(np.round((np.asarray(item["image1"]) + 0.5) * 255.0).astype(np.uint8))
-        im2.append(np.round((np.asarray(item["image2"]) + 0.5) * 255.0).astype(np.uint8))
-        frames.append(int(item["frame"]))
-    if not im1:
-        from adapter.data.datasets import DataError
-
-        raise DataError(f"no pairs for {cams[0]}-{cams[1]} in {root}/{split}")
-    return PairSet(torch.from_numpy(np.stack(im1)), torch.from_numpy(np.stack(im2)), np.asarray(frames))
 
 
 class TeacherView(NamedTuple):
@@ -304,7 +265,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     `LabelFn` in place of the paper's pseudo-labels. Nothing is written before the pairs,
     the checkpoint and the batch size have been found usable."""
     out = Path(cfg.out)
-    pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit)
+    pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit, cfg.max_skipped)
     per_epoch = steps_per_epoch(len(pairs), cfg.batch_size, "pairs")
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
@@ -405,6 +366,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     schedule = Schedule.of(cfg, len(pairs), start_epoch, start_step)
     stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save, elapsed, last)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
+               "skipped_pairs": pairs.skipped,
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
                "rotation0": r0.tolist(), "rotation": r.tolist(),
                "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))}
@@ -422,16 +384,6 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
               f"R drift {summary['r_drift_deg']:.2f}°, {elapsed / 60:.1f} min"
               + (f", model {summary.get('checkpoint')}" if not stopped else ", interrupted"))
     return summary
-
-
-def pairs_fingerprint(pairs: PairSet) -> str:
-    """SHA-256 over the adaptation images, recorded so a bundle says what it was adapted on."""
-    import hashlib
-
-    h = hashlib.sha256()
-    h.update(pairs.images1.numpy().tobytes())
-    h.update(pairs.images2.numpy().tobytes())
-    return h.hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -155,3 +155,22 @@ def test_config_options_follow_the_dataclass():
     assert got == Config(("b", "c"), False, np.inf, "y", Inner((1.0, 3.0)))
     with pytest.raises(SystemExit):
         p.parse_args(["--kind", "z"])
+
+
+def test_unusable_pairs_are_skipped_and_counted_up_to_the_limit(tmp_path, capsys):
+    """A folder of pairs from devices: an undecodable file is skipped, counted and listed in
+    the log; past max_skipped (here also an unmatched file) one line, exit 1, nothing written."""
+    pairs = _pair_folder(tmp_path / "pairs", 20)
+    (pairs / "view2" / "005.png").write_bytes(b"\x89PNG truncated")
+    model = seed0_model(tmp_path / "model.pt")
+    common = ["adapt", "--checkpoint", str(model), "--data", str(pairs), "--batch-size", "4", "--n-init", "8",
+              "--rgr-iters", "2", "--no-bf16", "--stop-after", "1"]
+    assert adapter_cli([*common, "--out", str(tmp_path / "run")]) == 130
+    log = json.loads((tmp_path / "run" / "log.json").read_text())
+    assert log["pairs"] == 19 and [p["name"] for p in log["skipped_pairs"]] == ["005"]
+    assert "005.png" in log["skipped_pairs"][0]["reason"] and "skipped 1 unusable pair" in capsys.readouterr().out
+    cv2.imwrite(str(pairs / "view1" / "999.png"), np.zeros((128, 128, 3), np.uint8))  # no partner
+    assert adapter_cli([*common, "--out", str(tmp_path / "refused")]) == 1  # 2 of 21 > 5 %
+    line = _one_error_line(capsys)
+    assert "2 of 21 pairs" in line and "max_skipped" in line and not (tmp_path / "refused").exists()
+    assert adapter_cli([*common, "--max-skipped", "0.1", "--out", str(tmp_path / "allowed")]) == 130
