@@ -120,11 +120,11 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     from adapter.adapt import AdaptConfig, adapt, load_pairs
     from adapter.checkpoint import load_checkpoint
 
-    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"), limit=16)
     base = dict(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
                 epochs=2, batch_size=8, bf16=False, rgr_iters=3)
     full = adapt(AdaptConfig(out=str(tmp_path / "a"), **base), pairs=pairs)
-    part = adapt(AdaptConfig(out=str(tmp_path / "b"), stop_after=4, **base), pairs=pairs)
+    part = adapt(AdaptConfig(out=str(tmp_path / "b"), stop_after=3, **base), pairs=pairs)  # mid-epoch 2
     assert not part["finished"]
     resumed = adapt(AdaptConfig(out=str(tmp_path / "b"), **base), resume=True, pairs=pairs)
     a, pa = load_checkpoint(full["checkpoint"])
@@ -134,6 +134,9 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     assert torch.equal(pa["rotation"], pb["rotation"])
 
 
+# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
+# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+@pytest.mark.slow
 def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_model, tmp_path, capsys):
     """A retrained model saved under the old name must not pick up the old run's state (it
     did: the runner's work folder handed back the previous model's adapted weights)."""
@@ -142,7 +145,7 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     from adapter.adapt import AdaptConfig, StaleStateError, adapt, load_pairs
     from adapter.experiments import main as experiments_cli
 
-    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"), limit=16)
     model = tmp_path / "model.pt"
     shutil.copy(tiny_model, model)
     base = dict(checkpoint=str(model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
@@ -158,7 +161,7 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     # the runner starts such a cell afresh instead of reporting the old model's result
     args = ["table2", "--pretrained", f"cross={model}", "--data", str(tiny_sets / "h1"), "--out",
             str(tmp_path / "t2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
-            "--pairs", "top_left-bottom_right"]
+            "--limit", "8", "--pairs", "top_left-bottom_right"]
     assert experiments_cli(args) == 0
     (tmp_path / "t2" / "cells" / "cross_h1_top_left-bottom_right.json").unlink()
     model.write_bytes(model.read_bytes() + b"\0")
@@ -167,11 +170,15 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     assert "starting afresh" in capsys.readouterr().out
 
 
+# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
+# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+@pytest.mark.slow
 def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     args = ["table2", "--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"),
-            "--out", str(tmp_path / "table2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
+            "--out", str(tmp_path / "table2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
+            "--limit", "8", "--pairs", "top_left-bottom_right"]
     assert experiments_cli(args) == 0
     cells = json.loads((tmp_path / "table2.json").read_text())
     assert len(cells) == 1 and cells[0]["pair"] == "top_left-bottom_right"
@@ -182,11 +189,14 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     assert "done, skipped" in capsys.readouterr().out
 
 
+# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
+# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+@pytest.mark.slow
 def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     common = ["--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"), "--work", str(tmp_path / "work"),
-              "--epochs", "1", "--batch-size", "8", "--pairs", "top_left-bottom_right"]
+              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right"]
     assert experiments_cli(["table2", "--out", str(tmp_path / "table2"), *common]) == 0
     assert experiments_cli(["table3", "--out", str(tmp_path / "table3"), *common, "--variants", "both", "none",
                             "--reuse", str(tmp_path / "table2" / "cells")]) == 0
@@ -221,7 +231,7 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
     import adapter.adapt as A
     from adapter.checkpoint import load_checkpoint
 
-    pairs = A.load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
+    pairs = A.load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"), limit=16)
     calls = {"n": 0}
     plain = A.detnet_loss
 
