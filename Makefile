@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test bench bundle clean
+.PHONY: setup run test test-quick bench bench-all bundle clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,8 +23,17 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# The inner loop: everything but the tests marked slow.
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m 'not slow'
+
+# lists every benchmark and how to start it (python -m bench.NAME); `make bench-all` runs those
+# that need nothing but the repository
 bench: $(STAMP)
-	$(PY) -m bench.bench_detnet
+	$(PY) -m bench
+
+bench-all: $(STAMP)
+	$(PY) -m bench all
 
 # The shipped bundle: the pre-trained light DetNet on the STB pair (rectified, R = identity).
 bundle: $(STAMP)

@@ -13,12 +13,11 @@ from typing import Any
 import torch
 
 from adapter.detnet import DetNet, DetNetConfig, check_state_dict
+from adapter.errors import CheckpointError
+
+__all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint"]
 
 FORMAT = "s2dhand-detnet/1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used: unreadable, foreign, or of the wrong trunk."""
 
 
 def file_sha256(path: str | Path) -> str:
@@ -50,7 +49,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a torch file: {exc}") from exc
+        # torch's own message runs to several lines of advice about weights_only: not this case
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a torch file ({type(exc).__name__}); "
+                              "point --checkpoint at a file written by this project") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a {FORMAT} checkpoint "
                               "(a published S2DHand state dict imports with adapter.detnet.load_reference_checkpoint)")
