@@ -105,3 +105,29 @@ def test_ray_runner_runs_a_job_to_a_checked_bundle_and_cancels_another(tmp_path,
         assert other.state == J.CANCELLED and not (tmp_path / "bundles" / "headset2-b").exists()
     finally:
         runner.close()
+
+
+def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_path, ray_head, pairs):
+    """The end-to-end story over HTTP with S2DHAND_RUNNER=ray: the job runs as a Ray job."""
+    from service_harness import ADMIN_TOKEN, start_server, stb_request
+    from tests.test_jobs_api import _wait, archive, upload
+
+    folder, intr = pairs
+    server = start_server(tmp_path / "data", max_batch=2, min_pairs=8, runner="ray", ray_address=ray_head)
+    h = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    files, form = stb_request()
+    try:
+        with server.client() as c:
+            old = c.get("/v1/bundles").json()["active"]
+            assert c.put("/v1/layout", headers=h, json={"name": "headset2-top", "intrinsics": intr}).status_code == 200
+            r = upload(c, archive(folder), layout="headset2-top")
+            assert r.status_code == 202, r.text
+            job = _wait(c, r.json()["id"], lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
+            assert job["state"] == "done", job
+            assert c.get("/v1/bundles").json()["active"] == job["bundle"]
+            assert c.post("/v1/pose", files=files, data=form).json()["bundle_id"] == job["bundle"]
+            assert "job " in c.get(f"/v1/adaptations/{job['id']}/logs", headers=h).text
+            assert c.post("/v1/bundles/rollback", headers=h).json()["active"] == old
+            assert c.post("/v1/pose", files=files, data=form).json()["bundle_id"] == old
+    finally:
+        server.stop()

@@ -82,3 +82,34 @@ def test_too_few_pairs_fails_with_a_code(tmp_path, pairs):
     assert run_job(store, store.claim(job_id=job.id)) == J.FAILED
     job = store.get(job.id)
     assert job.error.startswith("too_few_pairs:") and "5 usable pairs" in job.error
+
+
+@pytest.mark.slow
+def test_queue_mode_a_separate_worker_claims_runs_and_obeys_a_cancel(tmp_path, pairs):
+    import subprocess
+    import sys
+
+    from service.runners import REPO_ROOT, QueueRunner, worker_command
+
+    folder, _ = pairs
+    store = JobStore(tmp_path / "jobs.sqlite")
+    runner = QueueRunner(store)
+    job = store.create("headset2-top", job_spec(tmp_path, folder))
+    assert runner.submit(job) == "queue" and store.get(job.id).state == J.QUEUED  # only enqueued
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+    done = subprocess.run(worker_command(store.path, None) + ["--once"], cwd=REPO_ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert store.get(job.id).state in (J.DONE, J.REJECTED)
+    # A cancel reaches a long-lived worker through the store alone (no signal from the service).
+    other = store.create("headset2-b", job_spec(tmp_path, folder, layout="headset2-b", job_dir="k",
+                                                settings={**job_spec(tmp_path, folder)["settings"], "epochs": 5}))
+    worker = subprocess.Popen(worker_command(store.path, None), cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_for(store, other.id, lambda j: j.progress.get("step", 0) >= 1)
+        store.request_cancel(other.id)
+        assert wait_for(store, other.id, lambda j: j.state in J.TERMINAL, timeout_s=600).state == J.CANCELLED
+    finally:
+        os.killpg(worker.pid, signal.SIGKILL)
+        worker.wait()
