@@ -1,7 +1,7 @@
 """Layout-change alarm on synthetic headsets: requests until the alarm after a camera is
 turned partway through a stream, and false alarms over long unchanged streams.
 
-    .venv/bin/python bench/bench_alarm.py [--frames 300] [--after 80] [--out data/bench_alarm]
+    .venv/bin/python -m bench.bench_alarm [--frames 300] [--after 80] [--out data/bench_alarm]
 
 The rig is headset1's top pair; the stream's second half comes from the same rig with
 top_right turned by 10, 20 and 40 degrees (inward in yaw and about its optical axis). Each request

@@ -1,6 +1,6 @@
 """Does the label-free check (adapter/check.py) agree with the labelled Mono-M / Dual-M?
 
-    .venv/bin/python bench/bench_check.py [--data data/h2_tiny] [--cams top_left top_right]
+    .venv/bin/python -m bench.bench_check [--data data/h2_tiny] [--cams top_left top_right]
 
 On a synthetic headset set's test split (labels read only for the metrics), every candidate
 (a network and its R) is compared with the fair baseline (the pre-trained network, R
