@@ -9,7 +9,9 @@ is the shipped network (models/pretrained/detnet_light.pt, torch, the same weigh
 bundle holds) on the two hand crops; its 2D peaks go back to full-image px with the crops'
 transforms. The bundle's R is the rig's true R (an ideal adapted bundle); the alarm
 (service/alarm.py, defaults but the window) runs twice: 3D route only (no intrinsics) and 3D +
-2D (intrinsics known). False alarms: the unchanged stream in 5 shuffled orders per route.
+2D (intrinsics known); and, to show what the 2D route does with accurate peaks, with the true
+2D joints (labels, plus 2 px noise) in place of the network's. False alarms: the unchanged
+stream in 5 shuffled orders per route.
 Prints a table, writes bench/results/alarm.json.
 """
 
@@ -83,17 +85,24 @@ def predictions(root: Path) -> dict[str, np.ndarray]:
         out["uv" + k] = crop_to_full(uv, ann["crop_affine"][rows].astype(np.float64))
         out["K" + k] = ann["K"][rows[0]].astype(np.float64)
     out["R"] = rig_relative_rotation(root, *CAMS)
+    # The true 2D joints (labels: only to show what the 2D route does with accurate peaks).
+    rng = np.random.default_rng(5)
+    for k, col in (("1", 0), ("2", 1)):
+        rows = np.array([p[col] for p in ds.pairs])
+        out["uv_true" + k] = ann["uv_full"][rows].astype(np.float64) + rng.normal(scale=2.0, size=(len(rows), 21, 2))
     return out
 
 
-def run_alarm(streams: list[tuple[dict, np.ndarray]], r: np.ndarray, intr, window: int) -> tuple[int | None, LayoutAlarm]:
-    """Feed (predictions, frame indices) in order; the request number the alarm rose at."""
+def run_alarm(streams: list[tuple[dict, np.ndarray]], r: np.ndarray, intr, window: int,
+              uv: str = "uv") -> tuple[int | None, LayoutAlarm]:
+    """Feed (predictions, frame indices) in order; the request number the alarm rose at.
+    uv: "uv" (the network's peaks) or "uv_true" (the true 2D joints + 2 px noise)."""
     alarm = LayoutAlarm(r, AlarmConfig(window=window), intr)
     n = 0
     for p, idx in streams:
         for i in idx:
             n += 1
-            alarm.observe(p["joints1"][i], p["joints2"][i], p["conf1"][i], p["conf2"][i], p["uv1"][i], p["uv2"][i])
+            alarm.observe(p["joints1"][i], p["joints2"][i], p["conf1"][i], p["conf2"][i], p[uv + "1"][i], p[uv + "2"][i])
             if alarm.changed:
                 return n, alarm
     return None, alarm
@@ -118,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         actual = float(rotation_angle(r_true, turned["R"]))
         stream = [(base, np.arange(a.before)), (turned, np.arange(a.after))]
         row = {"turn_deg": turn, "relative_rotation_change_deg": actual}
-        for route, k in (("3d", None), ("2d", intr)):
-            n, alarm = run_alarm(stream, r_true, k, a.window)
+        for route, k, uv in (("3d", None, "uv"), ("2d", intr, "uv"), ("2d_true_peaks", intr, "uv_true")):
+            n, alarm = run_alarm(stream, r_true, k, a.window, uv)
             s = alarm.status()
             row[f"{route}_requests_after_turn"] = None if n is None or n <= a.before else n - a.before
             row[f"{route}_raised_before_turn"] = n is not None and n <= a.before
@@ -131,18 +140,18 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         per_turn[turn] = row
     rng = np.random.default_rng(0)
-    false = {"3d": 0, "2d": 0}
+    false = {"3d": 0, "2d": 0, "2d_true_peaks": 0}
     orders = 5
     shifts = {"3d": [], "2d_epipolar_px": [], "2d_reference_px": None}
     for o in range(orders):
         idx = rng.permutation(a.frames)
-        for route, k in (("3d", None), ("2d", intr)):
-            n, alarm = run_alarm([(base, idx)], r_true, k, a.window)
+        for route, k, uv in (("3d", None, "uv"), ("2d", intr, "uv"), ("2d_true_peaks", intr, "uv_true")):
+            n, alarm = run_alarm([(base, idx)], r_true, k, a.window, uv)
             false[route] += n is not None
             s = alarm.status()
             if route == "3d":
                 shifts["3d"].append(s["rotation_shift_deg"])
-            else:
+            elif route == "2d":
                 shifts["2d_epipolar_px"].append(s["epipolar_px"])
                 shifts["2d_reference_px"] = s["epipolar_reference_px"]
     per_frame = rotation_angle(r_true[None], __import__("handpose.geometry", fromlist=["kabsch"]).kabsch(
@@ -155,9 +164,13 @@ def main(argv: list[str] | None = None) -> int:
                         ("3d_requests_after_turn", "3D: requests", ""), ("3d_shift_deg", "3D shift", ""),
                         ("3d_threshold_deg", "3D thr", ""), ("2d_requests_after_turn", "2D: requests", ""),
                         ("2d_route", "2D route", ""), ("2d_epipolar_px", "epi px", ""),
-                        ("2d_epipolar_threshold_px", "epi thr px", "")])
+                        ("2d_epipolar_threshold_px", "epi thr px", ""),
+                        ("2d_true_peaks_requests_after_turn", "true 2D: requests", ""),
+                        ("2d_true_peaks_epipolar_px", "true epi px", ""),
+                        ("2d_true_peaks_epipolar_threshold_px", "true thr px", "")])
     print(f"false alarms over {a.frames} unchanged requests, {orders} orders: 3D route {false['3d']}/{orders}, "
-          f"3D+2D {false['2d']}/{orders}; ('-': no alarm within {a.after} requests after the turn)")
+          f"3D+2D {false['2d']}/{orders}, 3D+2D with the true 2D joints {false['2d_true_peaks']}/{orders}; "
+          f"('-': no alarm within {a.after} requests after the turn)")
     print("(other work shared the machine: figures are counts, not timings)")
     write_json("alarm.json", {"machine": info, "seconds": time.perf_counter() - t0, "window": a.window,
                               "frames_unchanged": a.frames, "before": a.before, "after": a.after,
