@@ -1,0 +1,108 @@
+"""`estimate_rotation`: the one entry point that runs the 3D, 2D and combined routes on one
+camera pair, chooses, predicts the chosen estimate's error and says whether to trust it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from handpose.geometry import rotation_angle
+from handpose.rotation.epipolar import correspondences, rotation_from_epipolar
+from handpose.rotation.refine import combined
+from handpose.rotation.report import RotationReport
+from handpose.rotation.route3d import rotation_from_3d
+
+
+_METHODS = ("auto", "3d_robust", "3d_chordal", "3d_kabsch_all", "2d_epipolar", "combined")
+
+
+def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None = None,
+                      conf2: np.ndarray | None = None, uv1: np.ndarray | None = None,
+                      uv2: np.ndarray | None = None, K1: np.ndarray | None = None,
+                      K2: np.ndarray | None = None, *, dist1: np.ndarray | None = None,
+                      dist2: np.ndarray | None = None, method: str = "auto",
+                      threshold_px: float = 4.0, scale_px: float = 3.0,
+                      prior_sigma_deg: float = 20.0, prior_weight: float = 1.0,
+                      frame_times: np.ndarray | None = None, min_conf: float = 0.0,
+                      **epipolar_kw: Any) -> tuple[np.ndarray, RotationReport]:
+    """Relative rotation R of a camera pair (x2 = R @ x1; rows J2 ≈ J1 @ R.T).
+
+    j1, j2: (N, 21, 3) per-frame 3D predictions of views 1 and 2 (any unit, any root);
+    conf1, conf2: (N, 21) optional per-joint confidences; uv1, uv2: (N, 21, 2) full-image
+    pixels of the same joints (`crop_to_full` maps crop coordinates); K1, K2: (3, 3)
+    intrinsics (dist1/dist2: optional OpenCV distortion coefficients).
+    method 'auto': with uv and K, the combined estimate when the 2D data is not degenerate,
+    the rotation-only fit for a zero-baseline pair, else the robust 3D estimate; without
+    them, the robust 3D estimate. Any other name in ('3d_robust', '3d_chordal',
+    '3d_kabsch_all', '2d_epipolar', 'combined') forces that estimate (ValueError if it
+    could not be computed). threshold_px: RANSAC/inlier threshold; scale_px: Cauchy scale
+    of the refinement; prior_*: the 3D prior's strength (see `refine`). frame_times:
+    (N,) capture times (or frame numbers) of the samples; given, the combined refinement
+    also fits view 2's capture delay from the hand's image motion (unsynchronised cameras),
+    reported as time_offset in the same unit. Extra keywords go to `rotation_from_epipolar`.
+    Returns (R (3, 3), RotationReport).
+    """
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    est3 = rotation_from_3d(j1, j2, conf1, conf2)
+    rotations: dict[str, np.ndarray | None] = {
+        "3d_chordal": est3.chordal, "3d_robust": est3.robust, "3d_kabsch_all": est3.kabsch_all}
+    degenerate: dict[str, tuple[str, ...]] = {}
+    if est3.reasons:
+        degenerate["3d"] = est3.reasons
+    kw: dict[str, Any] = dict(n_frames=est3.n_frames, n_frames_3d=est3.n_frames_used,
+                              spread_3d_deg=est3.spread_deg, outlier_frames_3d=est3.outlier_frames)
+    translation = None
+    have_2d = uv1 is not None and uv2 is not None and K1 is not None and K2 is not None
+    chosen, ok = "3d_robust", est3.robust is not None
+    if have_2d:
+        corr = correspondences(uv1, uv2, K1, K2, conf1, conf2, dist1, dist2, min_conf, frame_times)
+        epi = rotation_from_epipolar(uv1, uv2, K1, K2, threshold_px=threshold_px, _corr=corr, **epipolar_kw)
+        rotations["2d_epipolar"] = epi.R
+        if epi.reasons:
+            degenerate["2d_epipolar"] = epi.reasons
+        kw |= dict(n_points_2d=epi.n_points, n_inliers=epi.n_inliers, inlier_ratio=epi.inlier_ratio,
+                   median_sampson_px=epi.median_sampson_px, parallax_px=epi.parallax_px,
+                   homography_px=epi.homography_px, cheirality_ratio=epi.cheirality_ratio)
+        if epi.R is not None and est3.robust is not None:
+            kw["angle_2d_3d_deg"] = float(rotation_angle(epi.R, est3.robust))
+        if epi.R is not None and epi.t is not None:
+            starts: dict[str, tuple[np.ndarray, np.ndarray | None]] = {"2d_epipolar": (epi.R, epi.t)}
+            if est3.robust is not None:
+                starts["3d_robust"] = (est3.robust, None)
+            # Pixel noise from the RANSAC inliers' median Sampson distance (MAD -> sigma).
+            noise_px = max(1.4826 * epi.median_sampson_px, 1e-3)
+            comb = combined(corr, starts, est3.robust, threshold_px, scale_px, prior_sigma_deg,
+                             prior_weight, time_offset=frame_times is not None, noise_px=noise_px)
+            rotations["combined"] = comb.R
+            translation = comb.t
+            if comb.reasons:
+                degenerate["combined"] = comb.reasons
+            kw |= dict(n_inliers=comb.n_inliers, inlier_ratio=comb.inlier_ratio,
+                       median_sampson_px=comb.median_sampson_px,
+                       median_sampson_all_px=comb.median_sampson_all_px,
+                       cheirality_ratio=comb.cheirality_ratio, combined_start=comb.start,
+                       time_offset=comb.time_offset,
+                       angle_combined_2d_deg=float(rotation_angle(comb.R, epi.R)))
+            if est3.robust is not None:
+                kw["angle_combined_3d_deg"] = float(rotation_angle(comb.R, est3.robust))
+            chosen, ok = "combined", not comb.reasons
+        elif epi.R is not None:  # zero baseline: the rotation-only fit is the answer
+            rotations["2d_rotation_only"] = epi.R
+            chosen, ok = "2d_rotation_only", True
+        else:
+            rotations["combined"] = None
+            degenerate.setdefault("combined", ("2D data degenerate",))
+    if method != "auto":
+        chosen = method
+        if rotations.get(chosen) is None:
+            raise ValueError(f"estimate {method!r} unavailable: {degenerate or 'no 2D input'}")
+        ok = chosen not in degenerate
+    r = rotations.get(chosen)
+    if r is None:  # nothing usable at all: identity, flagged, never NaN
+        r, ok = np.eye(3), False
+    report = RotationReport(method=chosen, R=r, ok=bool(ok), rotations=rotations,
+                            translation_dir=translation, degenerate=degenerate, **kw)
+    return r, report
+
