@@ -136,7 +136,7 @@ def test_2d_and_combined_exact_on_noise_free_correspondences(rng):
     assert np.allclose(rep.translation_dir, t_true / np.linalg.norm(t_true), atol=1e-4)
     assert rep.inlier_ratio == 1.0 and rep.median_sampson_px < 1e-3
     assert rep.angle_combined_3d_deg == pytest.approx(20.0, abs=0.5)
-    assert rep.acceptable() and not rep.acceptable(max_angle_to_3d_deg=10.0)
+    assert rep.acceptable() and not rep.acceptable(max_angle_to_3d_deg=10.0)  # noqa
     json.dumps(rep.to_dict(), allow_nan=False)
 
 

@@ -127,6 +127,7 @@ class Correspondences:
     n_frames: int
     v2: np.ndarray | None = None  # (P, 2) view-2 image velocity, undistorted px per time unit
     dt: float = 1.0               # typical time step between samples (scales the offset prior)
+    frame: np.ndarray | None = None  # (P,) index of each point's frame in the input (capture order)
 
 
 def _velocity(u: np.ndarray, times: np.ndarray, max_gap: float) -> np.ndarray:
@@ -173,6 +174,7 @@ def correspondences(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.nda
     ok = np.isfinite(uv1).all(-1) & np.isfinite(uv2).all(-1) & (w > 0)
     frames = int(ok.any(-1).sum())
     p1, p2, wv = uv1[ok], uv2[ok], w[ok]
+    frame = np.nonzero(ok)[0]
     v2, dt = None, 1.0
     if len(p1):
         u1, x1 = _undistort(p1, k1, dist1)
@@ -191,7 +193,12 @@ def correspondences(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.nda
             v2 = np.nan_to_num(_velocity(full, times, 1.5 * dt)[ok], nan=0.0)
     else:
         u1 = u2 = x1 = x2 = np.zeros((0, 2))
-    return Correspondences(u1, u2, x1, x2, wv, k1, k2, frames, v2, dt)
+    return Correspondences(u1, u2, x1, x2, wv, k1, k2, frames, v2, dt, frame)
+
+
+# Robust estimators of the essential matrix (OpenCV >= 4.5 has the USAC framework).
+RANSAC_METHODS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "usac_default": cv2.USAC_DEFAULT,
+                  "usac_accurate": cv2.USAC_ACCURATE, "lmeds": cv2.LMEDS}
 
 
 def _mean_focal(k1: np.ndarray, k2: np.ndarray) -> float:
@@ -206,15 +213,21 @@ def rotation_from_epipolar(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2:
                            min_inliers: int = 15, min_inlier_ratio: float = 0.25,
                            min_parallax_px: float = 1.0, parallax_ratio: float = 4.0,
                            min_cheirality: float = 0.5, min_conf: float = 0.0,
-                           _corr: Correspondences | None = None) -> Epipolar:
+                           ransac: str = "magsac", _corr: Correspondences | None = None) -> Epipolar:
     """R and translation direction from 2D joint correspondences across frames.
 
     uv1, uv2: (N, 21, 2) full-image pixels of the same joints in views 1 and 2 (use
     `crop_to_full` for crop coordinates); k1, k2: (3, 3) intrinsics; dist*: optional OpenCV
     distortion coefficients. conf*: (N, 21) optional; joints at or below min_conf in either
     view are not used. RANSAC runs on normalised points (focal 1) with threshold_px divided by
-    the mean focal length. Returns x2 = R @ x1 + t; degenerate data gives R = None and reasons.
+    the mean focal length. ransac: the robust estimator of E, one of RANSAC_METHODS ('ransac':
+    OpenCV's classic RANSAC; 'magsac' (default): USAC with MAGSAC++ scoring, which
+    marginalises over the noise scale instead of trusting one threshold; 'usac_default',
+    'usac_accurate', 'lmeds'); bench/bench_rotation_sweep.py compares them.
+    Returns x2 = R @ x1 + t; degenerate data gives R = None and reasons.
     """
+    if ransac not in RANSAC_METHODS:
+        raise ValueError(f"ransac must be one of {sorted(RANSAC_METHODS)}, got {ransac!r}")
     c = _corr if _corr is not None else correspondences(uv1, uv2, k1, k2, conf1, conf2, dist1, dist2, min_conf)
     n = len(c.u1)
     nan = float("nan")
@@ -246,7 +259,7 @@ def rotation_from_epipolar(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2:
     f = _mean_focal(c.k1, c.k2)
     thr = threshold_px / f
     try:
-        e_all, mask = cv2.findEssentialMat(c.x1, c.x2, np.eye(3), method=cv2.RANSAC, prob=prob,
+        e_all, mask = cv2.findEssentialMat(c.x1, c.x2, np.eye(3), method=RANSAC_METHODS[ransac], prob=prob,
                                            threshold=thr, maxIters=max_iters)
     except cv2.error:
         e_all, mask = None, None

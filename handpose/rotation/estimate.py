@@ -12,6 +12,8 @@ from handpose.rotation.epipolar import correspondences, rotation_from_epipolar
 from handpose.rotation.refine import combined
 from handpose.rotation.report import RotationReport
 from handpose.rotation.route3d import rotation_from_3d
+from handpose.rotation.uncertainty import (LEAN_RATIO, MIN_FRAMES, THREE_D_BIAS_DEG, error_quantile_deg,
+                                           predicted_error_deg)
 
 
 _METHODS = ("auto", "3d_robust", "3d_chordal", "3d_kabsch_all", "2d_epipolar", "combined")
@@ -40,7 +42,11 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
     of the refinement; prior_*: the 3D prior's strength (see `refine`). frame_times:
     (N,) capture times (or frame numbers) of the samples; given, the combined refinement
     also fits view 2's capture delay from the hand's image motion (unsynchronised cameras),
-    reported as time_offset in the same unit. Extra keywords go to `rotation_from_epipolar`.
+    reported as time_offset in the same unit. Extra keywords go to `rotation_from_epipolar`
+    (ransac='magsac' | 'ransac' | ... picks the essential-matrix estimator).
+    Every frame counts, weighted by its confidence; the report carries the returned R's
+    predicted error (degrees, 90 % coverage), says when the images leave part of R to the 3D
+    prior (leans_on_3d), and refuses a pair with fewer than MIN_FRAMES co-visible frames.
     Returns (R (3, 3), RotationReport).
     """
     if method not in _METHODS:
@@ -54,12 +60,15 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
     kw: dict[str, Any] = dict(n_frames=est3.n_frames, n_frames_3d=est3.n_frames_used,
                               spread_3d_deg=est3.spread_deg, outlier_frames_3d=est3.outlier_frames)
     translation = None
+    comb = None
+    n_covisible = est3.n_frames_used
     have_2d = uv1 is not None and uv2 is not None and K1 is not None and K2 is not None
     chosen, ok = "3d_robust", est3.robust is not None
     if have_2d:
         corr = correspondences(uv1, uv2, K1, K2, conf1, conf2, dist1, dist2, min_conf, frame_times)
         epi = rotation_from_epipolar(uv1, uv2, K1, K2, threshold_px=threshold_px, _corr=corr, **epipolar_kw)
         rotations["2d_epipolar"] = epi.R
+        n_covisible = epi.n_frames
         if epi.reasons:
             degenerate["2d_epipolar"] = epi.reasons
         kw |= dict(n_points_2d=epi.n_points, n_inliers=epi.n_inliers, inlier_ratio=epi.inlier_ratio,
@@ -102,7 +111,39 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
     r = rotations.get(chosen)
     if r is None:  # nothing usable at all: identity, flagged, never NaN
         r, ok = np.eye(3), False
+    kw |= _prediction(chosen, comb, n_covisible, ok)
     report = RotationReport(method=chosen, R=r, ok=bool(ok), rotations=rotations,
                             translation_dir=translation, degenerate=degenerate, **kw)
     return r, report
+
+
+def _prediction(chosen: str, comb, n_covisible: int, ok: bool) -> dict[str, Any]:
+    """The report's predicted error, 3D reliance, refusals and notes for the chosen estimate."""
+    inf = float("inf")
+    refused: list[str] = []
+    notes: list[str] = []
+    if n_covisible < MIN_FRAMES:
+        refused.append(f"too few co-visible frames: {n_covisible} < {MIN_FRAMES} (below it the "
+                       f"predicted error no longer covers the true one; collect more frames)")
+    if not ok:
+        refused.append(f"the {chosen} estimate failed its checks (see degenerate)")
+    out: dict[str, Any] = dict(predicted_error_deg=inf, predicted_error_2d_deg=inf)
+    if chosen == "combined" and comb is not None:
+        pred = predicted_error_deg(comb.cov, comb.ambiguity_deg)
+        pred_2d = predicted_error_deg(comb.cov_data, comb.ambiguity_deg)
+        lean = not error_quantile_deg(comb.cov_data) <= LEAN_RATIO * error_quantile_deg(comb.cov)
+        if lean:
+            notes.append(f"the images alone fix R only to {pred_2d:.1f} deg (a narrow or weak pair): the 3D "
+                         f"estimate, biased 15-35 deg per view on real estimators, decides the rest")
+        if comb.ambiguity_deg > 0:
+            notes.append(f"another minimum {comb.ambiguity_deg:.1f} deg away fits the images as well")
+        out |= dict(predicted_error_deg=pred, predicted_error_2d_deg=pred_2d, leans_on_3d=bool(lean),
+                    ambiguity_deg=float(comb.ambiguity_deg))
+    elif chosen.startswith("3d"):
+        notes.append(f"3D-only estimate: its error is the estimator's per-view bias, bounded by "
+                     f"{THREE_D_BIAS_DEG:.0f} deg; give 2D joints and intrinsics for a usable R")
+        out |= dict(predicted_error_deg=THREE_D_BIAS_DEG, leans_on_3d=True)
+    else:
+        notes.append(f"no error model for the {chosen} estimate: predicted error unknown")
+    return out | dict(refused=tuple(refused), notes=tuple(notes))
 

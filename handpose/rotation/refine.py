@@ -27,7 +27,9 @@ class Combined:
     start: which estimate the winning start came from. time_offset: fitted capture delay
     of view 2 in the unit of the frame times (None when not fitted). Quality figures:
     inlier_ratio (Sampson < threshold_px), median_sampson_px over inliers and over all
-    points, cheirality_ratio (inliers triangulated in front of both cameras).
+    points, cheirality_ratio (inliers triangulated in front of both cameras). cov / cov_data:
+    the rotation's covariance (see `refine`); ambiguity_deg: angle to the farthest other start's
+    optimum whose objective is statistically as good (0 when none).
     """
     R: np.ndarray
     t: np.ndarray
@@ -40,26 +42,61 @@ class Combined:
     cheirality_ratio: float
     iterations: int
     reasons: tuple[str, ...] = ()
+    cov: np.ndarray | None = None        # (3, 3) rad^2 of R, with the 3D prior (see refine)
+    cov_data: np.ndarray | None = None   # (3, 3) rad^2 of R, images alone
+    n_blocks: int = 0                    # independent units behind the covariance
+    ambiguity_deg: float = 0.0           # farthest other minimum the data cannot tell apart
 
 
 
 def _tangent_basis(t: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane perpendicular to unit t."""
     a = np.eye(3)[np.argmin(np.abs(t))]
-    u = np.cross(t, a)
+    u = _cross(t, a)
     u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(t, u)], 1)
+    return np.stack([u, _cross(t, u)], 1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross's overhead dominates the refinement loop)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _exp(w: np.ndarray) -> np.ndarray:
+    """so3_exp of one rotation vector (3,), through OpenCV's Rodrigues (same map, less overhead)."""
+    return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
+
+
+def _log(r: np.ndarray) -> np.ndarray:
+    """so3_log of one rotation (3, 3); near 180 degrees the general so3_log is the stable one."""
+    if np.trace(r) < -0.9:
+        return so3_log(r)
+    return cv2.Rodrigues(np.ascontiguousarray(r, dtype=np.float64))[0].reshape(3)
 
 
 def _robust_objective(r: np.ndarray, scale: float) -> float:
     return float(0.5 * scale ** 2 * np.log1p((r / scale) ** 2).sum())
 
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """One refinement's optimum: R, t (x2 = R @ x1 + t), view 2's delay, the objective, and
+    the rotation's covariance (3, 3) in rad^2, left tangent (R = exp(d) R_hat), with the 3D
+    prior and from the image data alone (inf where the images leave a direction free)."""
+    R: np.ndarray
+    t: np.ndarray
+    delay: float
+    objective: float
+    iterations: int
+    cov: np.ndarray
+    cov_data: np.ndarray
+    n_blocks: int
+
 
 def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
                     r_prior: np.ndarray | None = None, prior_sigma_deg: float = 20.0,
                     prior_weight: float = 1.0, scale_px: float = 3.0, noise_px: float = 1.0,
-                    max_iters: int = 50, time_offset: bool = False
-                    ) -> tuple[np.ndarray, np.ndarray, float, float, int]:
+                    max_iters: int = 50, time_offset: bool = False, block_frames: int = 5
+                    ) -> Fit:
     """Minimise sum_i rho(w_i * Sampson_i in px) + priors over R and the translation direction.
 
     rho: Cauchy with scale scale_px (outlier joints count for little, never for nothing).
@@ -71,7 +108,8 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     of one time step; unsynchronised cameras otherwise turn hand motion into epipolar error.
     Levenberg-Marquardt on the IRLS normal equations, numeric Jacobian over 5 (or 6)
     parameters: 3 rotation, 2 on the t sphere (, 1 delay).
-    Returns (R, t, delay, objective, iterations), x2 = R @ x1 + t.
+    Returns a `Fit` (x2 = R @ x1 + t) with the rotation's covariance at the optimum (`_sandwich`,
+    blocks of block_frames consecutive frames as the independent units).
     """
     b1, b2 = bearings(c.x1), bearings(c.x2)
     r = np.asarray(r0, dtype=np.float64)
@@ -83,10 +121,21 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     sigma = np.radians(prior_sigma_deg)
     prior_scale = np.sqrt(prior_weight) * noise_px
 
+    h1 = np.concatenate([c.u1, np.ones((len(c.u1), 1))], -1)
+    h2 = np.concatenate([c.u2, np.ones((len(c.u2), 1))], -1)
+    v2 = np.concatenate([c.v2, np.zeros((len(c.v2), 1))], -1) if use_delay else None
+    k1i, k2it = np.linalg.inv(c.k1), np.linalg.inv(c.k2).T
+
     def residuals(r: np.ndarray, t: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray]:
-        u2 = c.u2 - delay * c.v2 if use_delay else c.u2
-        data = sw * sampson_distance(fundamental(r, t, c.k1, c.k2), c.u1, u2)
-        prior = [prior_scale * so3_log(r @ r_prior.T) / sigma] if r_prior is not None else []
+        # sampson_distance, inlined on precomputed homogeneous points (the hot loop).
+        f = k2it @ skew(t) @ r @ k1i
+        hb = h2 - delay * v2 if use_delay else h2
+        fu1 = h1 @ f.T
+        ftu2 = hb @ f
+        num = (hb * fu1).sum(-1)
+        den = fu1[:, 0] ** 2 + fu1[:, 1] ** 2 + ftu2[:, 0] ** 2 + ftu2[:, 1] ** 2
+        data = sw * num / np.sqrt(np.maximum(den, 1e-300))
+        prior = [prior_scale * _log(r @ r_prior.T) / sigma] if r_prior is not None else []
         if use_delay:
             prior.append(np.array([prior_scale * delay / c.dt]))
         return data, (np.concatenate(prior) if prior else np.zeros(0))
@@ -94,7 +143,7 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     def apply(r: np.ndarray, t: np.ndarray, delay: float, step: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, float]:
         t_new = t + _tangent_basis(t) @ step[3:5]
-        return so3_exp(step[:3]) @ r, t_new / np.linalg.norm(t_new), delay + (step[5] * c.dt if use_delay else 0.0)
+        return _exp(step[:3]) @ r, t_new / np.linalg.norm(t_new), delay + (step[5] * c.dt if use_delay else 0.0)
 
     def objective(d: np.ndarray, p: np.ndarray) -> float:
         return _robust_objective(d, scale_px) + 0.5 * float(p @ p)
@@ -137,23 +186,85 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
         r, t, delay, d, p, obj = r_new, t_new, delay_new, d_new, p_new, obj_new
         if converged:
             break
-    return r, t, delay, obj, it
+    cov, cov_data, n_blocks = _sandwich(c, r, t, delay, residuals, apply, n_par, scale_px, noise_px,
+                                        block_frames)
+    return Fit(r, t, float(delay), float(obj), it, cov, cov_data, n_blocks)
+
+
+def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, residuals, apply,
+              n_par: int, scale_px: float, noise_px: float, block_frames: int
+              ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Covariance (3, 3), rad^2, of the rotation (left tangent: R = exp(d) R_hat) at the optimum:
+    with the prior, and from the data alone (inf where the images leave a direction free).
+
+    Sandwich (M-estimator / cluster-robust) form H^-1 M H^-1: H = J^T W J over all residuals
+    (IRLS weights of the Cauchy loss on the data, 1 on the prior), M = the spread of the
+    gradient contributions of independent units. A unit is a block of consecutive frames,
+    not a joint: one hand's joints share a detection error (a shifted hand, a lag of the
+    other camera), and neighbouring frames share a pose, so joints or single frames as
+    independent units would promise an accuracy the data does not have. G/(G-1) corrects
+    the sum's small-sample bias. The prior's rows count as one unit of variance noise_px^2
+    times its own information (a calibrated Gaussian prior).
+    """
+    d, p = residuals(r, t, delay)
+    h = 1e-6
+    cols = []
+    for k in range(n_par):
+        step = np.zeros(6)
+        step[k] = h
+        dp, pp = residuals(*apply(r, t, delay, step))
+        dm, pm = residuals(*apply(r, t, delay, -step))
+        cols.append(np.concatenate([dp - dm, pp - pm]) / (2 * h))
+    jac = np.stack(cols, 1)
+    jd, jp = jac[:len(d)], jac[len(d):]
+    wd = 1.0 / (1.0 + (d / scale_px) ** 2)
+    h_data = jd.T @ (wd[:, None] * jd)
+    h_prior = jp.T @ jp
+    frame = c.frame if c.frame is not None else np.arange(len(d))
+    _, idx = np.unique(frame // max(block_frames, 1), return_inverse=True)
+    g = np.zeros((int(idx.max()) + 1 if len(idx) else 0, n_par))
+    np.add.at(g, idx, (wd * d)[:, None] * jd)
+    n_blocks = len(g)
+    meat = g.T @ g * (n_blocks / max(n_blocks - 1, 1))
+    nan = np.full((3, 3), np.inf)
+
+    def inv(a: np.ndarray) -> np.ndarray | None:
+        try:
+            w, v = np.linalg.eigh(0.5 * (a + a.T))
+        except np.linalg.LinAlgError:
+            return None
+        if w.max() <= 0 or w.min() <= 1e-12 * w.max():
+            return None
+        return (v / w) @ v.T
+
+    hi = inv(h_data + h_prior)
+    cov = nan if hi is None else (hi @ (meat + noise_px ** 2 * h_prior) @ hi)[:3, :3]
+    hd = inv(h_data)
+    cov_data = nan if hd is None else (hd @ meat @ hd)[:3, :3]
+    return cov, cov_data, n_blocks
 
 
 def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray | None]],
-              r_prior: np.ndarray | None, threshold_px: float, scale_px: float,
-              prior_sigma_deg: float, prior_weight: float, time_offset: bool,
-              noise_px: float) -> Combined:
+             r_prior: np.ndarray | None, threshold_px: float, scale_px: float,
+             prior_sigma_deg: float, prior_weight: float, time_offset: bool,
+             noise_px: float) -> Combined:
     """Refine from every start, keep the lowest objective, then settle the twisted-pair
-    ambiguity (Sampson error cannot tell R from R rotated 180 deg about t) by cheirality."""
-    best: tuple[float, str, np.ndarray, np.ndarray, float, int] | None = None
-    for name, (r0, t0) in starts.items():
-        r, t, delay, obj, it = refine(c, r0, t0, r_prior, prior_sigma_deg, prior_weight, scale_px,
-                                       noise_px=noise_px, time_offset=time_offset)
-        if best is None or obj < best[0]:
-            best = (obj, name, r, t, delay, it)
-    assert best is not None
-    _, name, r, t, delay, it = best
+    ambiguity (Sampson error cannot tell R from R rotated 180 deg about t) by cheirality.
+
+    Another start's optimum within a likelihood-ratio margin of the best one (objective
+    difference under noise_px^2 * chi2_3(90%) / 2) is a minimum the data cannot exclude; its
+    angle to the best one (up to the twisted pair) is reported as ambiguity_deg."""
+    fits = {name: refine(c, r0, t0, r_prior, prior_sigma_deg, prior_weight, scale_px,
+                         noise_px=noise_px, time_offset=time_offset) for name, (r0, t0) in starts.items()}
+    name = min(fits, key=lambda k: fits[k].objective)
+    best = fits[name]
+    r, t, delay, it = best.R, best.t, best.delay, best.iterations
+    margin = noise_px ** 2 * 6.25 / 2.0  # chi-square, 3 dof, 90 %
+    ambiguity = 0.0
+    for other in fits.values():
+        if other is not best and other.objective - best.objective < margin:
+            twisted = _twist(other.R, other.t)
+            ambiguity = max(ambiguity, min(_angle_deg(other.R, r), _angle_deg(twisted, r)))
     fitted_delay = time_offset and c.v2 is not None
     u2 = c.u2 - delay * c.v2 if fitted_delay else c.u2
     x2 = c.x2
@@ -171,10 +282,26 @@ def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray 
     if cheir < 0.5:
         reasons.append(f"cheirality check failed after refinement: {cheir:.0%} in front")
     n_inl = int(inl.sum())
+    q = r_c @ r.T  # identity, or the twist: carry the covariance over (left tangent)
     return Combined(R=r_c, t=t_c, start=name, time_offset=float(delay) if fitted_delay else None,
                     n_inliers=n_inl, inlier_ratio=n_inl / max(len(d), 1),
                     median_sampson_px=float(np.median(d[inl])) if n_inl else float("nan"),
                     median_sampson_all_px=float(np.median(d)) if len(d) else float("nan"),
-                    cheirality_ratio=cheir, iterations=it, reasons=tuple(reasons))
+                    cheirality_ratio=cheir, iterations=it, reasons=tuple(reasons),
+                    cov=_carry(q, best.cov), cov_data=_carry(q, best.cov_data), n_blocks=best.n_blocks,
+                    ambiguity_deg=float(ambiguity))
 
 
+def _carry(q: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Covariance of R_hat's left tangent carried to q @ R_hat's (inf stays inf)."""
+    return q @ cov @ q.T if np.isfinite(cov).all() else cov
+
+
+def _twist(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The twisted-pair partner of R: rotated 180 degrees about the baseline t."""
+    t = t / max(np.linalg.norm(t), _EPS)
+    return (2.0 * np.outer(t, t) - np.eye(3)) @ r
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(so3_log(a @ b.T))))

@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from handpose.rotation.uncertainty import COVERAGE, DEFAULT_MAX_DEG
+
 
 def _jsonable(x: Any) -> Any:
     if isinstance(x, np.ndarray):
@@ -38,6 +40,12 @@ class RotationReport:
     parallax_px (near 0: zero baseline), homography_px (near 0: near-planar points).
     translation_dir: unit t of x2 = R @ x1 + t (combined route). time_offset: fitted capture
     delay of view 2 in frame-time units (only with frame_times).
+    predicted_error_deg: the returned R's error, in degrees, predicted to hold for 90 % of
+    pairs (see uncertainty.py; inf when nothing could be predicted); predicted_error_2d_deg:
+    the same from the images alone (without the 3D prior); leans_on_3d: the images leave part
+    of R free (a narrow or weak pair) and the 3D prior decides it; ambiguity_deg: another
+    minimum the data cannot exclude; refused: why the pair must not be trusted whatever its
+    predicted error (too few frames, a failed check); notes: plain-language remarks.
     """
     method: str
     R: np.ndarray
@@ -62,19 +70,34 @@ class RotationReport:
     angle_combined_2d_deg: float = float("nan")
     combined_start: str | None = None
     time_offset: float | None = None
+    predicted_error_deg: float = float("inf")
+    predicted_error_2d_deg: float = float("inf")
+    leans_on_3d: bool = False
+    ambiguity_deg: float = 0.0
+    refused: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
 
-    def acceptable(self, min_inlier_ratio: float = 0.4, max_sampson_px: float = 4.0,
-                   max_angle_to_3d_deg: float = 60.0) -> bool:
-        """One threshold decision for a pair: ok, and for image-based results enough
-        inliers, small epipolar error, and no gross disagreement with the 3D estimate
-        (which is itself biased by up to ~35 deg on real cameras, hence the loose default)."""
-        if not self.ok:
+    def acceptable(self, max_deg: float | None = None, *, min_inlier_ratio: float = 0.4,
+                   max_sampson_px: float = 4.0, max_angle_to_3d_deg: float = 60.0) -> bool:
+        """Whether to trust R for a use that tolerates max_deg degrees of error (default
+        DEFAULT_MAX_DEG): not refused, its route's checks passed, and the predicted error
+        (which covers the true one for >= 90 % of pairs) within max_deg. Image-based results
+        must also keep the old sanity checks: enough inliers, a small epipolar error, and no
+        gross disagreement with the 3D estimate (itself biased by up to ~35 deg on real
+        cameras, hence the loose default)."""
+        limit = DEFAULT_MAX_DEG if max_deg is None else float(max_deg)
+        if not self.ok or self.refused or not self.predicted_error_deg <= limit:
             return False
         if self.method not in ("combined", "2d_epipolar", "2d_rotation_only"):
             return True
         angle = self.angle_combined_3d_deg if self.method == "combined" else self.angle_2d_3d_deg
         return bool(self.inlier_ratio >= min_inlier_ratio and self.median_sampson_px <= max_sampson_px
                     and not angle > max_angle_to_3d_deg)
+
+    @property
+    def coverage(self) -> float:
+        """The fraction of pairs whose true error the predicted one is meant to cover."""
+        return COVERAGE
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict: matrices as nested lists, NaN as None."""

@@ -1,0 +1,237 @@
+"""Relative rotation on synthetic camera pairs: error surface, predicted-error coverage, RANSAC variants.
+
+    .venv/bin/python bench/bench_rotation_sweep.py [--pairs 4] [--seed 0] [--calibrate]
+
+Every estimate of `handpose.rotation.estimate_rotation` (frame times given, as on the real
+capture) on synthetic pairs from `handpose.rotation.synthetic`: realistic predictions (about
+7 px 2D error with a per-view bias, 3D hands tilted 15-35 deg per view, outlier frames,
+wrong-hand detections, view 2 up to half a frame late), on
+- generator-like cameras (640x480, 40-90 deg field of view), sweeping the co-visible frames
+  (20 to 500) and the angle between the cameras (10 to 180 deg), `--pairs` pairs per cell;
+- every camera pair of the headset rigs in rigs/*.json (20-50 deg apart), at each frame count.
+Prints the median error and the predicted error's coverage (true error <= predicted) by
+(frames, angle), the refusal and wrong-yes rates of `acceptable()`, a RANSAC-variant
+comparison (classic RANSAC, MAGSAC++, USAC accurate) on the 80-frame generator pairs, and
+writes bench/results/rotation_sweep.json.
+
+--calibrate draws the pairs from other seeds (seed + 1000) and fits uncertainty.KAPPA and
+FLOOR_DEG (the smallest predicted errors whose coverage on pairs with >= MIN_FRAMES frames is
+>= 92 %, a margin over the 90 % claimed), printing them for handpose/rotation/uncertainty.py
+and writing bench/results/rotation_calibration.json. The reported sweep never sees them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # run as a script: make the repo's packages importable
+    sys.path.insert(0, str(ROOT))
+
+from adapter.data.rig import load_rig  # noqa: E402  (numpy only)
+from bench.common import machine, print_table, write_json  # noqa: E402
+from handpose.geometry import rotation_angle  # noqa: E402
+from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
+from handpose.rotation.synthetic import (SyntheticPair, generator_cameras, headset_camera,  # noqa: E402
+                                         synthetic_pair)
+
+FRAMES = (20, 40, 80, 160, 500)
+ANGLES = (10, 20, 35, 60, 90, 135, 180)
+HEADSET_CENTRE = np.array([0.0, 60.0, 330.0])  # mm, headset axes: in front and below the eyes
+VARIANTS = ("ransac", "magsac", "usac_accurate")
+
+
+def _pairs(seed: int, per_cell: int) -> list[tuple[dict, SyntheticPair]]:
+    """Every synthetic pair of the sweep, seeded per pair (one changed cell changes no other)."""
+    out = []
+    for fi, n in enumerate(FRAMES):
+        for ai, ang in enumerate(ANGLES):
+            for k in range(per_cell):
+                rng = np.random.default_rng([seed, fi, ai, k])
+                c1, c2, centre = generator_cameras(rng, ang)
+                out.append(({"kind": "generator", "frames": n, "angle_bin": ang},
+                            synthetic_pair(rng, c1, c2, centre, n)))
+    for ri, path in enumerate(sorted((ROOT / "rigs").glob("*.json"))):
+        rig = load_rig(path)
+        cams = [headset_camera(c.K, c.R, c.t, c.width, c.height) for c in rig.cameras]
+        for fi, n in enumerate(FRAMES):
+            for i in range(len(cams)):
+                for j in range(i + 1, len(cams)):
+                    rng = np.random.default_rng([seed, 100 + ri, fi, i, j])
+                    p = synthetic_pair(rng, cams[i], cams[j], HEADSET_CENTRE, n, kind=rig.name)
+                    out.append(({"kind": rig.name, "frames": n, "angle_bin": _bin(p.angle_deg)}, p))
+    return out
+
+
+def _finite(x: object) -> object:
+    """NaN/inf -> None, recursively, so the JSON stays standard."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def _bin(angle: float) -> int:
+    return min(ANGLES, key=lambda a: abs(a - angle))
+
+
+def _run(meta: dict, p: SyntheticPair, **kw) -> dict:
+    t0 = time.perf_counter()
+    r, rep = estimate_rotation(**p.inputs(), **kw)
+    sec = time.perf_counter() - t0
+    err = {k: (float(rotation_angle(v, p.R_true)) if v is not None else None) for k, v in rep.rotations.items()}
+    return {**meta, "angle_deg": round(p.angle_deg, 2), "delay": round(p.delay, 3), "method": rep.method,
+            "error_deg": float(rotation_angle(r, p.R_true)), "errors_deg": err,
+            "predicted_deg": rep.predicted_error_deg, "predicted_2d_deg": rep.predicted_error_2d_deg,
+            "ambiguity_deg": rep.ambiguity_deg, "leans_on_3d": rep.leans_on_3d,
+            "refused": list(rep.refused), "acceptable": rep.acceptable(), "seconds": sec}
+
+
+def _covered(rows: list[dict]) -> float:
+    ok = [r["error_deg"] <= r["predicted_deg"] for r in rows]
+    return float(np.mean(ok)) if ok else float("nan")
+
+
+def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
+    """Smallest (kappa, floor) predictions with coverage >= target on the unrefused combined pairs.
+    The raw quantile q90 is recovered from each report's prediction with the constants in use."""
+    use = [r for r in rows if r["method"] == "combined" and r["frames"] >= uncertainty.MIN_FRAMES
+           and np.isfinite(r["predicted_deg"])]
+    amb = np.array([r["ambiguity_deg"] for r in use])
+    base = np.array([r["predicted_deg"] for r in use]) - amb
+    q90 = np.sqrt(np.maximum(base ** 2 - uncertainty.FLOOR_DEG ** 2, 0.0)) / uncertainty.KAPPA
+    err = np.array([r["error_deg"] for r in use])
+    best = None
+    for floor in np.arange(0.0, 6.01, 0.25):
+        for kappa in np.arange(0.5, 8.01, 0.05):
+            pred = np.hypot(kappa * q90, floor) + amb
+            if np.mean(err <= pred) >= target:
+                cand = (float(np.median(pred)), float(kappa), float(floor), float(np.mean(err <= pred)))
+                if best is None or cand[0] < best[0]:
+                    best = cand
+                break
+    assert best is not None, "no calibration reaches the target coverage"
+    by_frames = {}
+    for n in FRAMES:  # coverage per frame count with the fitted constants (all pairs, refused too)
+        sel = [i for i, r in enumerate(rows) if r["method"] == "combined" and r["frames"] == n]
+        a = np.array([rows[i]["ambiguity_deg"] for i in sel])
+        b = np.array([rows[i]["predicted_deg"] for i in sel]) - a
+        q = np.sqrt(np.maximum(b ** 2 - uncertainty.FLOOR_DEG ** 2, 0.0)) / uncertainty.KAPPA
+        pred = np.hypot(best[1] * q, best[2]) + a
+        by_frames[n] = float(np.mean(np.array([rows[i]["error_deg"] for i in sel]) <= pred))
+    return {"kappa": round(best[1], 2), "floor_deg": best[2], "median_predicted_deg": best[0],
+            "coverage": best[3], "target": target, "n_pairs": len(use), "coverage_by_frames": by_frames}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=4, help="generator pairs per (frames, angle) cell")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--calibrate", action="store_true", help="fit KAPPA, FLOOR_DEG on other seeds")
+    args = parser.parse_args()
+    seed = args.seed + (1000 if args.calibrate else 0)
+    pairs = _pairs(seed, args.pairs)
+    print(f"{len(pairs)} synthetic pairs (seed {seed}); other work shared this 2-core machine", flush=True)
+    rows = []
+    t0 = time.perf_counter()
+    for i, (meta, p) in enumerate(pairs):
+        rows.append(_run(meta, p))
+        if (i + 1) % 25 == 0:
+            print(f"  {i + 1}/{len(pairs)} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if args.calibrate:
+        cal = _calibrate(rows)
+        print(f"fitted on {cal['n_pairs']} pairs: KAPPA = {cal['kappa']}, FLOOR_DEG = {cal['floor_deg']} "
+              f"(coverage {cal['coverage']:.1%}, median predicted {cal['median_predicted_deg']:.2f} deg); "
+              f"coverage by frames: {cal['coverage_by_frames']}")
+        write_json("rotation_calibration.json", _finite({"machine": machine(), "seed": seed,
+                                                 "command": "python bench/bench_rotation_sweep.py --calibrate",
+                                                 "constants_in_use": _constants(), "fit": cal, "pairs": rows}))
+        return
+    # RANSAC variants on the 80-frame generator pairs (same pairs, same everything else).
+    variants: dict[str, list[dict]] = {v: [] for v in VARIANTS}
+    for meta, p in pairs:
+        if meta["kind"] == "generator" and meta["frames"] == 80:
+            for v in VARIANTS:
+                variants[v].append(_run(meta, p, ransac=v))
+    wall = time.perf_counter() - t0
+    _report(rows, variants, wall, seed, args.pairs)
+
+
+def _constants() -> dict:
+    return {k: getattr(uncertainty, k) for k in ("COVERAGE", "KAPPA", "FLOOR_DEG", "THREE_D_BIAS_DEG",
+                                                 "MIN_FRAMES", "LEAN_RATIO", "DEFAULT_MAX_DEG")}
+
+
+def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed: int, per_cell: int) -> None:
+    gen = [r for r in rows if r["kind"] == "generator"]
+    table = []
+    for n in FRAMES:
+        row: dict = {"frames": n}
+        for a in ANGLES:
+            sel = [r for r in gen if r["frames"] == n and r["angle_bin"] == a]
+            row[f"e{a}"] = float(np.median([r["error_deg"] for r in sel]))
+            row[f"c{a}"] = _covered(sel)
+        sel = [r for r in rows if r["frames"] == n and r["kind"] != "generator"]
+        row["headset"] = float(np.median([r["error_deg"] for r in sel]))
+        row["headset_cov"] = _covered(sel)
+        row["coverage"] = _covered([r for r in rows if r["frames"] == n])
+        row["accepted"] = float(np.mean([r["acceptable"] for r in rows if r["frames"] == n]))
+        table.append(row)
+    print("median rotation error (deg) by co-visible frames (rows) and angle between the cameras (columns), "
+          "generator cameras; headset rigs' pairs (20-50 deg) apart; coverage = share with error <= predicted:")
+    print_table(table, [("frames", "frames", "d")] + [(f"e{a}", f"{a} deg", ".2f") for a in ANGLES]
+                + [("headset", "headset", ".2f"), ("coverage", "coverage", ".0%"), ("accepted", "accepted", ".0%")])
+    print("coverage by cell:")
+    print_table(table, [("frames", "frames", "d")] + [(f"c{a}", f"{a} deg", ".0%") for a in ANGLES]
+                + [("headset_cov", "headset", ".0%")])
+    limit = uncertainty.DEFAULT_MAX_DEG
+    accepted = [r for r in rows if r["acceptable"]]
+    wrong_yes = [r for r in accepted if r["error_deg"] > limit]
+    unrefused = [r for r in rows if not r["refused"]]
+    summary = {
+        "pairs": len(rows), "coverage_all": _covered(rows), "coverage_unrefused": _covered(unrefused),
+        "coverage_generator": _covered(gen), "coverage_headset": _covered([r for r in rows if r["kind"] != "generator"]),
+        "median_error_deg": float(np.median([r["error_deg"] for r in rows])),
+        "median_predicted_deg": float(np.median([r["predicted_deg"] for r in rows])),
+        "accepted_fraction": len(accepted) / len(rows), "wrong_yes": len(wrong_yes),
+        "wrong_yes_fraction_of_accepted": len(wrong_yes) / max(len(accepted), 1),
+        "worst_accepted_error_deg": max([r["error_deg"] for r in accepted], default=float("nan")),
+        "refused_fraction": float(np.mean([bool(r["refused"]) for r in rows])),
+        "leans_on_3d_fraction": float(np.mean([r["leans_on_3d"] for r in rows])),
+        "median_seconds": float(np.median([r["seconds"] for r in rows])), "wall_seconds": wall}
+    print(f"coverage {summary['coverage_all']:.1%} of all {len(rows)} pairs ({summary['coverage_unrefused']:.1%} "
+          f"of the unrefused; generator {summary['coverage_generator']:.1%}, headset {summary['coverage_headset']:.1%}); "
+          f"acceptable() at {limit:g} deg: {summary['accepted_fraction']:.0%} accepted, {len(wrong_yes)} wrong yes "
+          f"(worst accepted error {summary['worst_accepted_error_deg']:.2f} deg); refused "
+          f"{summary['refused_fraction']:.0%}; leaning on 3D {summary['leans_on_3d_fraction']:.0%}; "
+          f"median {summary['median_seconds']:.2f} s per estimate")
+    vt = []
+    for v, rs in variants.items():
+        e2 = [r["errors_deg"].get("2d_epipolar") for r in rs]
+        vt.append({"variant": v, "pairs": len(rs),
+                   "epi": float(np.median([e if e is not None else np.inf for e in e2])),
+                   "epi_failed": sum(e is None for e in e2),
+                   "comb": float(np.median([r["error_deg"] for r in rs])),
+                   "comb_p90": float(np.percentile([r["error_deg"] for r in rs], 90)),
+                   "cov": _covered(rs), "sec": float(np.median([r["seconds"] for r in rs]))})
+    print("RANSAC variants, 80-frame generator pairs (median error deg):")
+    print_table(vt, [("variant", "variant", ""), ("pairs", "pairs", "d"), ("epi", "2D epipol", ".2f"),
+                     ("epi_failed", "2D failed", "d"), ("comb", "combined", ".2f"), ("comb_p90", "comb p90", ".2f"),
+                     ("cov", "coverage", ".0%"), ("sec", "s/estimate", ".2f")])
+    write_json("rotation_sweep.json", _finite({
+        "machine": machine(), "seed": seed, "pairs_per_cell": per_cell,
+        "command": f"python bench/bench_rotation_sweep.py --pairs {per_cell} --seed {seed}",
+        "note": "other work shared this 2-core machine; seconds are indicative only",
+        "constants": _constants(), "summary": summary, "table": table, "ransac_variants": vt, "pairs": rows}))
+
+
+if __name__ == "__main__":
+    main()
