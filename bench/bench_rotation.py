@@ -7,13 +7,19 @@ PATH defaults to ../shared/data/multiview_real/mediapipe_4cams.npz beside the re
 of the six camera pairs, the geodesic error in degrees against the calibrated rotation of:
 3D chordal mean (the paper's initialisation), 3D robust mean, 3D one-shot Kabsch, 2D
 epipolar (RANSAC essential matrix), combined (robust Sampson refinement with a weak 3D
-prior), and combined with the capture delay fitted too (the frame numbers as times).
+prior), and combined with the capture delay fitted too (the frame numbers as times); beside
+them the report's predicted error of the combined + delay estimate (covered: true error <=
+predicted), its acceptable() at the default threshold, and the six pairs made cycle
+consistent by joint rotation averaging over the four cameras (handpose.rotation.averaging).
+Nothing here is fitted on these pairs: the predicted error's constants come from the
+synthetic sweep (bench/bench_rotation_sweep.py --calibrate).
 Prints a table and writes bench/results/rotation_real.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,9 +32,16 @@ if str(ROOT) not in sys.path:  # run as a script: make the repo's packages impor
 
 from bench.common import machine, print_table, write_json  # noqa: E402
 from handpose.geometry import rotation_angle  # noqa: E402
-from handpose.rotation import estimate_rotation  # noqa: E402
+from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
+from handpose.rotation.averaging import average_rotations  # noqa: E402
 
-DEFAULT = ROOT.parent / "shared" / "data" / "multiview_real" / "mediapipe_4cams.npz"
+def shared_dir() -> Path:
+    """../shared beside the repository, or $S2DHAND_SHARED (what adapter.paths.shared_dir reads)."""
+    env = os.environ.get("S2DHAND_SHARED")
+    return Path(env) if env else ROOT.parent / "shared"
+
+
+DEFAULT = shared_dir() / "data" / "multiview_real" / "mediapipe_4cams.npz"
 ESTIMATES = ("3d_chordal", "3d_robust", "3d_kabsch_all", "2d_epipolar", "combined", "combined_sync")
 
 
@@ -114,6 +127,10 @@ def main() -> None:
                "inlier_ratio": rep.inlier_ratio, "sampson_px": rep.median_sampson_px,
                "angle_2d_3d": rep.angle_2d_3d_deg,
                "offset": rep_sync.time_offset if rep_sync.time_offset is not None else float("nan"),
+               "predicted": rep_sync.predicted_error_deg, "accepted": rep_sync.acceptable(),
+               "covered": err["combined_sync"] <= rep_sync.predicted_error_deg,
+               "predicted_plain": rep.predicted_error_deg,
+               "covered_plain": err["combined"] <= rep.predicted_error_deg,
                "calib_angle": float(rotation_angle(x["R_true"]))}
         rows.append(row)
         records.append({"pair": [a, b], "frames": len(x["frames"]), "error_deg": err,
@@ -124,23 +141,42 @@ def main() -> None:
         print(f"  pair {a}-{b}: combined {err['combined']:.2f} deg, with delay {err['combined_sync']:.2f} deg "
               f"({t1 - t0:.2f} s + {t2 - t1:.2f} s)", flush=True)
     consistency = _consistency(rows, records)
+    # Joint rotation averaging over the four cameras (each pair's own frames, its predicted error).
+    keys = [tuple(r["pair"]) for r in records]
+    avg = average_rotations({k: np.array(r["report_with_time_offset"]["R"]) for k, r in zip(keys, records)},
+                            {k: r["report_with_time_offset"]["predicted_error_deg"] or float("inf")
+                             for k, r in zip(keys, records)})
+    for k, row in zip(keys, rows):
+        x = _pair_inputs(data, *k)
+        row["averaged"] = float(rotation_angle(avg.pairs[k], x["R_true"]))
+        row["avg_pred"] = avg.predicted_error_deg[k]
     medians = {k: float(np.nanmedian([r[k] for r in rows])) for k in ESTIMATES}
     failures = {k: int(np.sum([not np.isfinite(r[k]) for r in rows])) for k in ESTIMATES}
     table = rows + [{"pair": "median", "frames": int(np.median([r["frames"] for r in rows])), **medians,
                      **{k: float(np.nanmedian([r[k] for r in rows]))
-                        for k in ("inlier_ratio", "sampson_px", "angle_2d_3d", "calib_angle")},
-                     "offset": float("nan")}]  # a median of signed delays means nothing
+                        for k in ("inlier_ratio", "sampson_px", "angle_2d_3d", "calib_angle", "predicted",
+                                  "averaged", "avg_pred")},
+                     "offset": float("nan"), "covered": f"{sum(r['covered'] for r in rows)}/{len(rows)}",
+                     "accepted": f"{sum(r['accepted'] for r in rows)}/{len(rows)}"}]  # a median of signed delays means nothing
     print("rotation error vs calibration, degrees (x2 = R @ x1):")
     print_table(table, [("pair", "pair", ""), ("frames", "frames", "d"), ("calib_angle", "pair angle", ".1f"),
                         ("3d_chordal", "3D chordal", ".2f"), ("3d_robust", "3D robust", ".2f"),
                         ("3d_kabsch_all", "3D Kabsch1", ".2f"), ("2d_epipolar", "2D epipol", ".2f"),
                         ("combined", "combined", ".2f"), ("combined_sync", "comb+delay", ".2f"),
                         ("inlier_ratio", "inliers", ".2f"), ("sampson_px", "Sampson px", ".2f"),
-                        ("angle_2d_3d", "2D vs 3D", ".1f"), ("offset", "delay fr", ".2f")])
+                        ("angle_2d_3d", "2D vs 3D", ".1f"), ("offset", "delay fr", ".2f"),
+                        ("predicted", "predicted", ".2f"), ("covered", "covered", ""),
+                        ("accepted", "acceptable", ""), ("averaged", "averaged", ".2f")])
     print(f"delays per camera (frames, camera 0 = 0): {consistency['camera_delay_frames']}, "
           f"pair delays fit to {consistency['delay_fit_rms_frames']:.2f} frames rms")
     print(f"rotation cycle closure, combined: {consistency['cycle_closure_deg']['combined']} deg; "
           f"with delay: {consistency['cycle_closure_deg']['combined_sync']} deg")
+    cov_sync = float(np.mean([r["covered"] for r in rows]))
+    cov_plain = float(np.mean([r["covered_plain"] for r in rows]))
+    print(f"predicted error covers the true one on {cov_sync:.0%} of pairs (combined + delay), "
+          f"{cov_plain:.0%} (combined); acceptable() at {uncertainty.DEFAULT_MAX_DEG:g} deg: "
+          f"{sum(r['accepted'] for r in rows)} of {len(rows)}; averaged over 4 cameras: median "
+          f"{np.median([r['averaged'] for r in rows]):.2f} deg, inconsistent pairs {list(avg.inconsistent)}")
     best = min(medians, key=medians.get)
     print(f"best estimate: {best}, median {medians[best]:.2f} deg over {len(rows)} pairs")
     write_json("rotation_real.json", _finite({
@@ -154,7 +190,12 @@ def main() -> None:
             "combined": "Cauchy-robust Sampson (px) refinement of R, t from the better start, weak 3D prior",
             "combined_sync": "combined, also fitting camera 2's capture delay from the hand's image motion"},
         "median_error_deg": medians, "failed_pairs": failures, "best": best,
-        "consistency": consistency, "pairs": records}))
+        "consistency": consistency, "coverage": {"combined_sync": cov_sync, "combined": cov_plain},
+        "predicted_error_deg": {r["pair"]: r["predicted"] for r in rows},
+        "acceptable": {r["pair"]: r["accepted"] for r in rows},
+        "averaged": {"error_deg": {r["pair"]: r["averaged"] for r in rows}, **avg.to_dict()},
+        "constants": {k: getattr(uncertainty, k) for k in ("KAPPA", "FLOOR_DEG", "MIN_FRAMES", "DEFAULT_MAX_DEG")},
+        "pairs": records}))
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from handpose.rotation.synthetic import (SyntheticPair, generator_cameras, heads
 
 FRAMES = (20, 40, 80, 160, 500)
 ANGLES = (10, 20, 35, 60, 90, 135, 180)
-HEADSET_CENTRE = np.array([0.0, 60.0, 330.0])  # mm, headset axes: in front and below the eyes
+HEADSET_DEPTH = 350.0  # mm in front of both cameras of a headset pair: where the hands work
 VARIANTS = ("ransac", "magsac", "usac_accurate")
 
 
@@ -63,9 +63,15 @@ def _pairs(seed: int, per_cell: int) -> list[tuple[dict, SyntheticPair]]:
             for i in range(len(cams)):
                 for j in range(i + 1, len(cams)):
                     rng = np.random.default_rng([seed, 100 + ri, fi, i, j])
-                    p = synthetic_pair(rng, cams[i], cams[j], HEADSET_CENTRE, n, kind=rig.name)
+                    p = synthetic_pair(rng, cams[i], cams[j], _meeting_point(cams[i], cams[j]), n, kind=rig.name)
                     out.append(({"kind": rig.name, "frames": n, "angle_bin": _bin(p.angle_deg)}, p))
     return out
+
+
+def _meeting_point(a, b) -> np.ndarray:
+    """Between the points HEADSET_DEPTH along each camera's optical axis (headset mm)."""
+    pts = [-c.R.T @ c.t + HEADSET_DEPTH * c.R[2] for c in (a, b)]
+    return 0.5 * (pts[0] + pts[1])
 
 
 def _finite(x: object) -> object:

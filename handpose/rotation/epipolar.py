@@ -128,6 +128,7 @@ class Correspondences:
     v2: np.ndarray | None = None  # (P, 2) view-2 image velocity, undistorted px per time unit
     dt: float = 1.0               # typical time step between samples (scales the offset prior)
     frame: np.ndarray | None = None  # (P,) index of each point's frame in the input (capture order)
+    joint: np.ndarray | None = None  # (P,) joint index of each point
 
 
 def _velocity(u: np.ndarray, times: np.ndarray, max_gap: float) -> np.ndarray:
@@ -174,7 +175,7 @@ def correspondences(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.nda
     ok = np.isfinite(uv1).all(-1) & np.isfinite(uv2).all(-1) & (w > 0)
     frames = int(ok.any(-1).sum())
     p1, p2, wv = uv1[ok], uv2[ok], w[ok]
-    frame = np.nonzero(ok)[0]
+    frame, joint = np.nonzero(ok)
     v2, dt = None, 1.0
     if len(p1):
         u1, x1 = _undistort(p1, k1, dist1)
@@ -193,7 +194,7 @@ def correspondences(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2: np.nda
             v2 = np.nan_to_num(_velocity(full, times, 1.5 * dt)[ok], nan=0.0)
     else:
         u1 = u2 = x1 = x2 = np.zeros((0, 2))
-    return Correspondences(u1, u2, x1, x2, wv, k1, k2, frames, v2, dt, frame)
+    return Correspondences(u1, u2, x1, x2, wv, k1, k2, frames, v2, dt, frame, joint)
 
 
 # Robust estimators of the essential matrix (OpenCV >= 4.5 has the USAC framework).

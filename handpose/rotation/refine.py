@@ -197,14 +197,17 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
     """Covariance (3, 3), rad^2, of the rotation (left tangent: R = exp(d) R_hat) at the optimum:
     with the prior, and from the data alone (inf where the images leave a direction free).
 
-    Sandwich (M-estimator / cluster-robust) form H^-1 M H^-1: H = J^T W J over all residuals
-    (IRLS weights of the Cauchy loss on the data, 1 on the prior), M = the spread of the
-    gradient contributions of independent units. A unit is a block of consecutive frames,
-    not a joint: one hand's joints share a detection error (a shifted hand, a lag of the
-    other camera), and neighbouring frames share a pose, so joints or single frames as
-    independent units would promise an accuracy the data does not have. G/(G-1) corrects
-    the sum's small-sample bias. The prior's rows count as one unit of variance noise_px^2
-    times its own information (a calibrated Gaussian prior).
+    Sandwich (M-estimator, two-way cluster-robust) form H^-1 M H^-1: H = J^T W J over all
+    residuals (IRLS weights of the Cauchy loss on the data, 1 on the prior); M = the spread of
+    the gradient contributions of independent units, clustered two ways (Cameron, Gelbach &
+    Miller 2011): M = M_blocks + M_joints - M_points. Blocks of block_frames consecutive frames,
+    because one hand's joints share a detection error (a shifted hand, the other camera's lag)
+    and neighbouring frames share a pose; joints across all frames, because a monocular
+    estimator misplaces a joint the same way frame after frame, differently in each view (a
+    bias that shows only as a joint's residuals not averaging out). Joints or frames as
+    independent units would promise an accuracy the data does not have. G/(G-1) corrects each
+    sum's small-sample bias; M is clipped to positive semi-definite. The prior's rows count
+    with variance noise_px^2 times their own information (a calibrated Gaussian prior).
     """
     d, p = residuals(r, t, delay)
     h = 1e-6
@@ -220,12 +223,22 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
     wd = 1.0 / (1.0 + (d / scale_px) ** 2)
     h_data = jd.T @ (wd[:, None] * jd)
     h_prior = jp.T @ jp
+    score = (wd * d)[:, None] * jd  # (P, n_par) gradient contributions
+
+    def clustered(labels: np.ndarray) -> tuple[np.ndarray, int]:
+        _, idx = np.unique(labels, return_inverse=True)
+        g = np.zeros((int(idx.max()) + 1 if len(idx) else 0, n_par))
+        np.add.at(g, idx, score)
+        return g.T @ g * (len(g) / max(len(g) - 1, 1)), len(g)
+
     frame = c.frame if c.frame is not None else np.arange(len(d))
-    _, idx = np.unique(frame // max(block_frames, 1), return_inverse=True)
-    g = np.zeros((int(idx.max()) + 1 if len(idx) else 0, n_par))
-    np.add.at(g, idx, (wd * d)[:, None] * jd)
-    n_blocks = len(g)
-    meat = g.T @ g * (n_blocks / max(n_blocks - 1, 1))
+    m_blocks, n_blocks = clustered(frame // max(block_frames, 1))
+    meat = m_blocks
+    if c.joint is not None:
+        m_joints, _ = clustered(c.joint)
+        m_points, _ = clustered(np.arange(len(d)))
+        w, v = np.linalg.eigh(m_blocks + m_joints - m_points)
+        meat = (v * np.clip(w, 0.0, None)) @ v.T
     nan = np.full((3, 3), np.inf)
 
     def inv(a: np.ndarray) -> np.ndarray | None:

@@ -4,8 +4,11 @@ coverage of their predicted error) where no real pair exists yet.
 A procedural 21-joint hand (palm, five articulated fingers) moves smoothly (sums of
 sinusoids in position, orientation and finger flexion) in front of two cameras; view 2 may
 capture with a delay. The "predictions" carry the errors measured on real MediaPipe output
-(../shared/data/multiview_real): about 7 px in 2D (a fixed per-view, per-joint bias, a
-slowly drifting per-frame shift of the whole hand and white noise per joint), and 3D hands
+(../shared/data/multiview_real): about 7 px in 2D against the truth, made of a pose error
+both views share (a misjudged finger; no epipolar error), a per-view, per-joint bias fixed in
+the hand's frame (each camera sees a slightly different hand), a slowly drifting per-frame
+shift of the whole hand and white noise per joint; the view-inconsistent part is sized so
+that the Sampson errors match the real capture's (median about 2.5-3.5 px over all joints)), and 3D hands
 tilted by a fixed per-view rotation of 15-35 degrees (mostly about the camera's y axis),
 with per-frame jitter; some frames are outliers (2D thrown off, 3D in a random orientation)
 and some are wrong-hand detections in one view (the other hand, 15-25 cm away). Confidences
@@ -37,9 +40,10 @@ class Camera:
 @dataclass(frozen=True)
 class Noise:
     """The prediction errors (see the module docstring); px, degrees, mm, fractions of frames."""
-    white_px: float = 4.5          # per joint, per coordinate
-    bias_px: float = 2.5           # fixed per view and joint, per coordinate
-    drift_px: float = 2.5          # per frame shift of the whole hand, slowly varying
+    white_px: float = 2.5          # per joint, per coordinate
+    bias_mm: float = 3.0           # fixed per view and joint, in the hand's frame, per axis
+    drift_px: float = 2.0          # per frame shift of the whole hand, slowly varying
+    shared_mm: float = 4.0         # per frame and joint, the same 3D error seen by both views
     tilt_deg: tuple[float, float] = (15.0, 35.0)  # fixed per-view 3D tilt
     jitter_deg: float = 4.0        # per frame 3D rotation noise
     joint_mm: float = 6.0          # per joint 3D noise
@@ -120,7 +124,8 @@ def _smooth(rng: np.random.Generator, times: np.ndarray, dims: int, amp: float,
 
 
 def _motion(rng: np.random.Generator, centre: np.ndarray, facing: np.ndarray):
-    """A function time (T,) -> world joints (T, 21, 3) mm of one moving hand."""
+    """A function time (T,) -> (world joints (T, 21, 3) mm, hand orientation (T, 3, 3)) of
+    one moving hand."""
     r_base = _look(facing, rng.uniform(0, 360)) @ axis_angle_to_matrix(rng.normal(size=3), rng.uniform(0, 50))
     seeds = rng.integers(0, 2 ** 31, 3)
     flex_mean = rng.uniform(5, 45, size=(5, 3))
@@ -133,7 +138,8 @@ def _motion(rng: np.random.Generator, centre: np.ndarray, facing: np.ndarray):
         flex = np.clip(flex_mean + _smooth(np.random.default_rng(seeds[2]), times, 15, 20.0).reshape(-1, 5, 3),
                        -5, 90)
         local = hand_joints(flex, scale) - np.array([0.0, 45.0, 0.0])  # about the palm centre
-        return np.einsum("tij,tkj->tki", r_base @ rot, local) + pos[:, None, :]
+        orient = r_base @ rot
+        return np.einsum("tij,tkj->tki", orient, local) + pos[:, None, :], orient
     return at
 
 
@@ -195,9 +201,11 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
     for _ in range(max_tries):
         at = _motion(rng, hand_centre, facing if np.linalg.norm(facing) > 1 else np.array([0, 0, -1.0]))
         delay = rng.uniform(-noise.max_delay_frames, noise.max_delay_frames)
-        times = np.arange(6 * n_frames + 60, dtype=np.float64)
-        x1 = at(times) @ cam1.R.T + cam1.t
-        x2 = at(times + delay) @ cam2.R.T + cam2.t
+        times = np.arange(10 * n_frames + 60, dtype=np.float64)
+        (w1, o1), (w2, o2) = at(times), at(times + delay)
+        shared = rng.normal(scale=noise.shared_mm, size=w1.shape)
+        w1, w2 = w1 + shared, w2 + shared
+        x1, x2 = w1 @ cam1.R.T + cam1.t, w2 @ cam2.R.T + cam2.t
         uv1, ok1 = _view(x1, cam1)
         uv2, ok2 = _view(x2, cam2)
         vis = np.nonzero(ok1 & ok2)[0]
@@ -207,9 +215,10 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
         raise ValueError(f"no hand motion stays in both views for {n_frames} frames")
     # The first n_frames co-visible frames; a camera pair meets the hand in stretches.
     sel = vis[:n_frames]
-    x1, x2, uv1, uv2 = x1[sel], x2[sel], uv1[sel], uv2[sel]
+    x1, x2, o1, o2 = x1[sel], x2[sel], o1[sel], o2[sel]
     n = len(sel)
-    p1, p2 = _predict_2d(rng, uv1, noise), _predict_2d(rng, uv2, noise)
+    p1 = _predict_2d(rng, x1, cam1.R @ o1, cam1, noise)
+    p2 = _predict_2d(rng, x2, cam2.R @ o2, cam2, noise)
     q1, q2 = _predict_3d(rng, x1, noise), _predict_3d(rng, x2, noise)
     conf1, conf2 = rng.uniform(0.7, 1.0, n), rng.uniform(0.7, 1.0, n)
     # Outlier frames: one view's detection thrown off (2D shifted and scrambled, 3D anywhere).
@@ -225,12 +234,13 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
     if len(wrong):
         offset = rng.normal(size=3)
         offset *= rng.uniform(150, 250) / np.linalg.norm(offset)
-        other = at(times[sel][wrong]) * np.array([-1.0, 1.0, 1.0]) + offset + 2 * np.array([hand_centre[0], 0, 0])
+        w_other, o_other = at(times[sel][wrong])
+        other = w_other * np.array([-1.0, 1.0, 1.0]) + offset + 2 * np.array([hand_centre[0], 0, 0])
         for j, i in enumerate(wrong):
             view2 = rng.random() < 0.5
             cam, p, q, conf = (cam2, p2, q2, conf2) if view2 else (cam1, p1, q1, conf1)
             xo = other[j] @ cam.R.T + cam.t
-            p[i] = _predict_2d(rng, _view(xo[None], cam)[0], noise)[0]
+            p[i] = _predict_2d(rng, xo[None], cam.R @ o_other[j:j + 1], cam, noise)[0]
             q[i] = _predict_3d(rng, xo[None], noise)[0]
             conf[i] = rng.uniform(0.4, 0.95)
     jc1 = np.clip(conf1[:, None] + rng.normal(scale=0.05, size=(n, 21)), 0.05, 1.0)
@@ -249,11 +259,15 @@ def _view(x: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     return uv, inside.all(-1)
 
 
-def _predict_2d(rng: np.random.Generator, uv: np.ndarray, noise: Noise) -> np.ndarray:
-    n = len(uv)
-    bias = rng.normal(scale=noise.bias_px, size=(1, 21, 2))
+def _predict_2d(rng: np.random.Generator, x: np.ndarray, orient: np.ndarray, cam: Camera,
+                noise: Noise) -> np.ndarray:
+    """Predicted pixels (T, 21, 2) of camera-frame joints x (T, 21, 3) mm; orient (T, 3, 3):
+    the hand's axes in camera coordinates, which carry this view's joint bias."""
+    n = len(x)
+    bias = rng.normal(scale=noise.bias_mm, size=(21, 3))
+    uv, _ = _view(x + np.einsum("tij,kj->tki", orient, bias), cam)
     drift = _smooth(rng, np.arange(n, dtype=float), 2, noise.drift_px, (5.0, 30.0))[:, None, :]
-    return uv + bias + drift + rng.normal(scale=noise.white_px, size=uv.shape)
+    return uv + drift + rng.normal(scale=noise.white_px, size=uv.shape)
 
 
 def _predict_3d(rng: np.random.Generator, x: np.ndarray, noise: Noise) -> np.ndarray:
