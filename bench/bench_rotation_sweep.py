@@ -14,9 +14,9 @@ Prints the median error and the predicted error's coverage (true error <= predic
 comparison (classic RANSAC, MAGSAC++, USAC accurate) on the 80-frame generator pairs, and
 writes bench/results/rotation_sweep.json.
 
---calibrate draws the pairs from other seeds (seed + 1000) and fits uncertainty.KAPPA and
-FLOOR_DEG (the smallest predicted errors whose coverage on pairs with >= MIN_FRAMES frames is
->= 92 %, a margin over the 90 % claimed), printing them for handpose/rotation/uncertainty.py
+--calibrate draws the pairs from other seeds (seed + 1000) and fits uncertainty.BIAS_PX, KAPPA
+and FLOOR_DEG (the smallest predicted errors whose coverage on pairs with >= MIN_FRAMES frames
+is >= 92 %, a margin over the 90 % claimed), printing them for handpose/rotation/uncertainty.py
 and writing bench/results/rotation_calibration.json. The reported sweep never sees them.
 """
 
@@ -98,7 +98,14 @@ def _run(meta: dict, p: SyntheticPair, **kw) -> dict:
             "error_deg": float(rotation_angle(r, p.R_true)), "errors_deg": err,
             "predicted_deg": rep.predicted_error_deg, "predicted_2d_deg": rep.predicted_error_2d_deg,
             "ambiguity_deg": rep.ambiguity_deg, "leans_on_3d": rep.leans_on_3d,
-            "refused": list(rep.refused), "acceptable": rep.acceptable(), "seconds": sec}
+            "refused": list(rep.refused), "acceptable": rep.acceptable(), "seconds": sec,
+            "baseline_check_deg": rep.baseline_check_deg,
+            "cov_statistical": _mat(rep, "statistical"), "cov_bias_per_px2": _mat(rep, "bias_per_px2")}
+
+
+def _mat(rep, part: str) -> list | None:
+    m = (rep.covariance_parts or {}).get(part)
+    return None if m is None or not np.isfinite(m).all() else np.asarray(m).tolist()
 
 
 def _covered(rows: list[dict]) -> float:
@@ -106,35 +113,48 @@ def _covered(rows: list[dict]) -> float:
     return float(np.mean(ok)) if ok else float("nan")
 
 
+def _quantiles(cov: np.ndarray) -> np.ndarray:
+    """Vectorised uncertainty.error_quantile_deg over (N, 3, 3)."""
+    lam = np.clip(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2))), 0.0, None)
+    s1, s2 = lam.sum(1), np.maximum((lam ** 2).sum(1), 1e-300)
+    c, nu = s2 / np.maximum(s1, 1e-300), s1 ** 2 / s2
+    nu = np.maximum(nu, 1e-9)
+    chi = nu * np.maximum(1 - 2 / (9 * nu) + 1.2816 * np.sqrt(2 / (9 * nu)), 0) ** 3
+    return np.degrees(np.sqrt(c * chi))
+
+
 def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
-    """Smallest (kappa, floor) predictions with coverage >= target on the unrefused combined pairs.
-    The raw quantile q90 is recovered from each report's prediction with the constants in use."""
+    """The (BIAS_PX, KAPPA, FLOOR_DEG) with the smallest median prediction whose coverage on the
+    unrefused combined pairs is >= target, from each pair's two covariance parts."""
     use = [r for r in rows if r["method"] == "combined" and r["frames"] >= uncertainty.MIN_FRAMES
-           and np.isfinite(r["predicted_deg"])]
+           and r["cov_statistical"] is not None]
+    stat = np.array([r["cov_statistical"] for r in use])
+    bias = np.array([r["cov_bias_per_px2"] for r in use])
     amb = np.array([r["ambiguity_deg"] for r in use])
-    base = np.array([r["predicted_deg"] for r in use]) - amb
-    q90 = np.sqrt(np.maximum(base ** 2 - uncertainty.FLOOR_DEG ** 2, 0.0)) / uncertainty.KAPPA
     err = np.array([r["error_deg"] for r in use])
     best = None
-    for floor in np.arange(0.0, 6.01, 0.25):
-        for kappa in np.arange(0.5, 8.01, 0.05):
-            pred = np.hypot(kappa * q90, floor) + amb
-            if np.mean(err <= pred) >= target:
-                cand = (float(np.median(pred)), float(kappa), float(floor), float(np.mean(err <= pred)))
-                if best is None or cand[0] < best[0]:
-                    best = cand
-                break
+    for b in np.arange(0.0, 6.01, 0.25):
+        q = _quantiles(stat + b ** 2 * bias)
+        for kappa in (1.0, 1.25, 1.5, 2.0, 2.5, 3.0):
+            for floor in np.arange(0.0, 4.01, 0.25):
+                pred = np.hypot(kappa * q, floor) + amb
+                cov = float(np.mean(err <= pred))
+                if cov >= target:
+                    cand = (float(np.median(pred)), float(b), kappa, float(floor), cov)
+                    if best is None or cand[0] < best[0]:
+                        best = cand
+                    break
     assert best is not None, "no calibration reaches the target coverage"
+    _, b, kappa, floor, cov = best
     by_frames = {}
-    for n in FRAMES:  # coverage per frame count with the fitted constants (all pairs, refused too)
-        sel = [i for i, r in enumerate(rows) if r["method"] == "combined" and r["frames"] == n]
-        a = np.array([rows[i]["ambiguity_deg"] for i in sel])
-        b = np.array([rows[i]["predicted_deg"] for i in sel]) - a
-        q = np.sqrt(np.maximum(b ** 2 - uncertainty.FLOOR_DEG ** 2, 0.0)) / uncertainty.KAPPA
-        pred = np.hypot(best[1] * q, best[2]) + a
-        by_frames[n] = float(np.mean(np.array([rows[i]["error_deg"] for i in sel]) <= pred))
-    return {"kappa": round(best[1], 2), "floor_deg": best[2], "median_predicted_deg": best[0],
-            "coverage": best[3], "target": target, "n_pairs": len(use), "coverage_by_frames": by_frames}
+    for n in FRAMES:  # coverage per frame count with the fitted constants, refused pairs too
+        sel = [r for r in rows if r["method"] == "combined" and r["frames"] == n and r["cov_statistical"] is not None]
+        if sel:
+            q = _quantiles(np.array([r["cov_statistical"] for r in sel]) + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))
+            pred = np.hypot(kappa * q, floor) + np.array([r["ambiguity_deg"] for r in sel])
+            by_frames[n] = float(np.mean(np.array([r["error_deg"] for r in sel]) <= pred))
+    return {"bias_px": b, "kappa": kappa, "floor_deg": floor, "median_predicted_deg": best[0], "coverage": cov,
+            "target": target, "n_pairs": len(use), "coverage_by_frames": by_frames}
 
 
 def main() -> None:
@@ -154,7 +174,8 @@ def main() -> None:
             print(f"  {i + 1}/{len(pairs)} ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.calibrate:
         cal = _calibrate(rows)
-        print(f"fitted on {cal['n_pairs']} pairs: KAPPA = {cal['kappa']}, FLOOR_DEG = {cal['floor_deg']} "
+        print(f"fitted on {cal['n_pairs']} pairs: BIAS_PX = {cal['bias_px']}, KAPPA = {cal['kappa']}, "
+              f"FLOOR_DEG = {cal['floor_deg']} "
               f"(coverage {cal['coverage']:.1%}, median predicted {cal['median_predicted_deg']:.2f} deg); "
               f"coverage by frames: {cal['coverage_by_frames']}")
         write_json("rotation_calibration.json", _finite({"machine": machine(), "seed": seed,
@@ -172,7 +193,7 @@ def main() -> None:
 
 
 def _constants() -> dict:
-    return {k: getattr(uncertainty, k) for k in ("COVERAGE", "KAPPA", "FLOOR_DEG", "THREE_D_BIAS_DEG",
+    return {k: getattr(uncertainty, k) for k in ("COVERAGE", "BIAS_PX", "KAPPA", "FLOOR_DEG", "THREE_D_BIAS_DEG",
                                                  "MIN_FRAMES", "LEAN_RATIO", "DEFAULT_MAX_DEG")}
 
 

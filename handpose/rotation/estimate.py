@@ -12,7 +12,7 @@ from handpose.rotation.epipolar import correspondences, rotation_from_epipolar
 from handpose.rotation.refine import combined
 from handpose.rotation.report import RotationReport
 from handpose.rotation.route3d import rotation_from_3d
-from handpose.rotation.uncertainty import (LEAN_RATIO, MIN_FRAMES, THREE_D_BIAS_DEG, error_quantile_deg,
+from handpose.rotation.uncertainty import (BIAS_PX, LEAN_RATIO, MIN_FRAMES, THREE_D_BIAS_DEG, error_quantile_deg,
                                            predicted_error_deg)
 
 
@@ -83,7 +83,8 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
             # Pixel noise from the RANSAC inliers' median Sampson distance (MAD -> sigma).
             noise_px = max(1.4826 * epi.median_sampson_px, 1e-3)
             comb = combined(corr, starts, est3.robust, threshold_px, scale_px, prior_sigma_deg,
-                             prior_weight, time_offset=frame_times is not None, noise_px=noise_px)
+                             prior_weight, time_offset=frame_times is not None, noise_px=noise_px,
+                            bias_px=BIAS_PX)
             rotations["combined"] = comb.R
             translation = comb.t
             if comb.reasons:
@@ -96,6 +97,7 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
                        angle_combined_2d_deg=float(rotation_angle(comb.R, epi.R)))
             if est3.robust is not None:
                 kw["angle_combined_3d_deg"] = float(rotation_angle(comb.R, est3.robust))
+            kw["baseline_check_deg"] = _baseline_check_deg(j1, j2, uv1, uv2, K1, K2, comb.R, comb.t)
             chosen, ok = "combined", not comb.reasons
         elif epi.R is not None:  # zero baseline: the rotation-only fit is the answer
             rotations["2d_rotation_only"] = epi.R
@@ -115,6 +117,44 @@ def estimate_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None =
     report = RotationReport(method=chosen, R=r, ok=bool(ok), rotations=rotations,
                             translation_dir=translation, degenerate=degenerate, **kw)
     return r, report
+
+
+def hand_positions(j: np.ndarray, uv: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Rough camera-frame positions (N, 3) mm of the hand's joint centroid from its metric 3D
+    shape j (N, 21, 3) mm and its pixels uv (N, 21, 2): depth = focal * 3D size / 2D size
+    (weak perspective), along the ray of the 2D centroid. NaN where a frame has no joints."""
+    j = np.asarray(j, dtype=np.float64)
+    uv = np.asarray(uv, dtype=np.float64)
+    ok = np.isfinite(j).all(-1) & np.isfinite(uv).all(-1)
+    cnt = np.maximum(ok.sum(-1), 1)[:, None]
+    jm = np.where(ok[..., None], j, 0.0).sum(1) / cnt
+    um = np.where(ok[..., None], uv, 0.0).sum(1) / cnt
+    s3 = np.sqrt(np.where(ok, ((j - jm[:, None]) ** 2).sum(-1), 0.0).sum(-1) / cnt[:, 0])
+    s2 = np.sqrt(np.where(ok, ((uv - um[:, None]) ** 2).sum(-1), 0.0).sum(-1) / cnt[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where((ok.sum(-1) >= 3) & (s2 > 0), 0.5 * (k[0, 0] + k[1, 1]) * s3 / s2, np.nan)
+    ray = np.concatenate([um, np.ones((len(um), 1))], -1) @ np.linalg.inv(k).T
+    return ray * z[:, None]
+
+
+def _baseline_check_deg(j1, j2, uv1, uv2, k1, k2, r: np.ndarray, t: np.ndarray) -> float:
+    """Angle (degrees) between the fitted baseline t and the one the hand's positions imply
+    for the fitted R (median over frames of x2 - R x1, positions from `hand_positions`).
+
+    The images alone cannot tell a sideways baseline from one along the optical axis when a
+    per-view bias distorts a small hand: that false minimum puts the epipole inside the hand
+    and fits the distorted points better. The hands' rough positions (metric 3D size over
+    2D size) do not share that failure. NaN when the positions are unusable."""
+    x1 = hand_positions(j1, uv1, np.asarray(k1, dtype=np.float64))
+    x2 = hand_positions(j2, uv2, np.asarray(k2, dtype=np.float64))
+    d = x2 - x1 @ r.T
+    d = d[np.isfinite(d).all(-1)]
+    if len(d) < 3:
+        return float("nan")
+    th = np.median(d, 0)
+    if np.linalg.norm(th) <= 0:
+        return float("nan")
+    return float(np.degrees(np.arccos(np.clip(th @ t / np.linalg.norm(th) / np.linalg.norm(t), -1.0, 1.0))))
 
 
 def _prediction(chosen: str, comb, n_covisible: int, ok: bool) -> dict[str, Any]:
@@ -138,7 +178,9 @@ def _prediction(chosen: str, comb, n_covisible: int, ok: bool) -> dict[str, Any]
         if comb.ambiguity_deg > 0:
             notes.append(f"another minimum {comb.ambiguity_deg:.1f} deg away fits the images as well")
         out |= dict(predicted_error_deg=pred, predicted_error_2d_deg=pred_2d, leans_on_3d=bool(lean),
-                    ambiguity_deg=float(comb.ambiguity_deg))
+                    ambiguity_deg=float(comb.ambiguity_deg), covariance=comb.cov,
+                    covariance_parts={"statistical": comb.cov_statistical,
+                                      "bias_per_px2": comb.cov_bias_per_px2})
     elif chosen.startswith("3d"):
         notes.append(f"3D-only estimate: its error is the estimator's per-view bias, bounded by "
                      f"{THREE_D_BIAS_DEG:.0f} deg; give 2D joints and intrinsics for a usable R")

@@ -46,6 +46,8 @@ class Combined:
     cov_data: np.ndarray | None = None   # (3, 3) rad^2 of R, images alone
     n_blocks: int = 0                    # independent units behind the covariance
     ambiguity_deg: float = 0.0           # farthest other minimum the data cannot tell apart
+    cov_statistical: np.ndarray | None = None    # the parts of cov: statistical + bias_px^2 *
+    cov_bias_per_px2: np.ndarray | None = None   # per_px2 (see refine's _sandwich)
 
 
 
@@ -90,13 +92,15 @@ class Fit:
     cov: np.ndarray
     cov_data: np.ndarray
     n_blocks: int
+    cov_statistical: np.ndarray
+    cov_bias_per_px2: np.ndarray
 
 
 def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
                     r_prior: np.ndarray | None = None, prior_sigma_deg: float = 20.0,
                     prior_weight: float = 1.0, scale_px: float = 3.0, noise_px: float = 1.0,
-                    max_iters: int = 50, time_offset: bool = False, block_frames: int = 5
-                    ) -> Fit:
+                    max_iters: int = 50, time_offset: bool = False, block_frames: int = 5,
+                    bias_px: float = 0.0) -> Fit:
     """Minimise sum_i rho(w_i * Sampson_i in px) + priors over R and the translation direction.
 
     rho: Cauchy with scale scale_px (outlier joints count for little, never for nothing).
@@ -126,11 +130,15 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     v2 = np.concatenate([c.v2, np.zeros((len(c.v2), 1))], -1) if use_delay else None
     k1i, k2it = np.linalg.inv(c.k1), np.linalg.inv(c.k2).T
 
-    def residuals(r: np.ndarray, t: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray]:
-        # sampson_distance, inlined on precomputed homogeneous points (the hot loop).
+    def residuals(r: np.ndarray, t: np.ndarray, delay: float, shift1: np.ndarray | None = None,
+                  shift2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        # sampson_distance, inlined on precomputed homogeneous points (the hot loop);
+        # shift1/shift2 (3,): move every view-1/view-2 point (the bias sensitivity, `_sandwich`).
         f = k2it @ skew(t) @ r @ k1i
         hb = h2 - delay * v2 if use_delay else h2
-        fu1 = h1 @ f.T
+        ha = h1 if shift1 is None else h1 + shift1
+        hb = hb if shift2 is None else hb + shift2
+        fu1 = ha @ f.T
         ftu2 = hb @ f
         num = (hb * fu1).sum(-1)
         den = fu1[:, 0] ** 2 + fu1[:, 1] ** 2 + ftu2[:, 0] ** 2 + ftu2[:, 1] ** 2
@@ -186,14 +194,14 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
         r, t, delay, d, p, obj = r_new, t_new, delay_new, d_new, p_new, obj_new
         if converged:
             break
-    cov, cov_data, n_blocks = _sandwich(c, r, t, delay, residuals, apply, n_par, scale_px, noise_px,
-                                        block_frames)
-    return Fit(r, t, float(delay), float(obj), it, cov, cov_data, n_blocks)
+    cov, cov_data, n_blocks, cov_stat, cov_bias = _sandwich(c, r, t, delay, residuals, apply, n_par, scale_px, noise_px,
+                                        block_frames, bias_px)
+    return Fit(r, t, float(delay), float(obj), it, cov, cov_data, n_blocks, cov_stat, cov_bias)
 
 
 def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, residuals, apply,
-              n_par: int, scale_px: float, noise_px: float, block_frames: int
-              ) -> tuple[np.ndarray, np.ndarray, int]:
+              n_par: int, scale_px: float, noise_px: float, block_frames: int, bias_px: float = 0.0
+              ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]:
     """Covariance (3, 3), rad^2, of the rotation (left tangent: R = exp(d) R_hat) at the optimum:
     with the prior, and from the data alone (inf where the images leave a direction free).
 
@@ -208,6 +216,14 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
     independent units would promise an accuracy the data does not have. G/(G-1) corrects each
     sum's small-sample bias; M is clipped to positive semi-definite. The prior's rows count
     with variance noise_px^2 times their own information (a calibrated Gaussian prior).
+    Returns (cov, cov_data, blocks, cov_statistical, cov_bias_per_px2): cov = cov_statistical
+    + bias_px^2 * cov_bias_per_px2 (the two parts with the prior, for calibrating bias_px).
+
+    A bias the fit absorbs leaves no trace in the residuals, so M cannot see all of it; it is
+    propagated instead: every joint in every view is assumed moved by an unknown fixed offset
+    of bias_px per image axis, and its effect on the gradient, G = sum over that joint's points
+    of w J dr/du, adds bias_px^2 G G^T to M. This is what makes a narrow pair (whose R a
+    small consistent distortion of one view's hand turns far) predict a large error.
     """
     d, p = residuals(r, t, delay)
     h = 1e-6
@@ -233,6 +249,19 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
 
     frame = c.frame if c.frame is not None else np.arange(len(d))
     m_blocks, n_blocks = clustered(frame // max(block_frames, 1))
+    m_bias = np.zeros((n_par, n_par))
+    if c.joint is not None:
+        eps = 1e-3
+        for view in (1, 2):
+            for axis in (0, 1):
+                shift = np.zeros(3)
+                shift[axis] = eps
+                dp_, _ = residuals(r, t, delay, *((shift, None) if view == 1 else (None, shift)))
+                dm_, _ = residuals(r, t, delay, *((-shift, None) if view == 1 else (None, -shift)))
+                du = (dp_ - dm_) / (2 * eps)  # (P,) d residual / d (pixel of its own point)
+                g = np.zeros((int(c.joint.max()) + 1, n_par))
+                np.add.at(g, c.joint, (wd * du)[:, None] * jd)
+                m_bias += g.T @ g
     meat = m_blocks
     if c.joint is not None:
         m_joints, _ = clustered(c.joint)
@@ -251,16 +280,17 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
         return (v / w) @ v.T
 
     hi = inv(h_data + h_prior)
-    cov = nan if hi is None else (hi @ (meat + noise_px ** 2 * h_prior) @ hi)[:3, :3]
+    stat = nan if hi is None else (hi @ (meat + noise_px ** 2 * h_prior) @ hi)[:3, :3]
+    per_px2 = nan if hi is None else (hi @ m_bias @ hi)[:3, :3]
     hd = inv(h_data)
-    cov_data = nan if hd is None else (hd @ meat @ hd)[:3, :3]
-    return cov, cov_data, n_blocks
+    cov_data = nan if hd is None else (hd @ (meat + bias_px ** 2 * m_bias) @ hd)[:3, :3]
+    return stat + bias_px ** 2 * per_px2, cov_data, n_blocks, stat, per_px2
 
 
 def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray | None]],
              r_prior: np.ndarray | None, threshold_px: float, scale_px: float,
              prior_sigma_deg: float, prior_weight: float, time_offset: bool,
-             noise_px: float) -> Combined:
+             noise_px: float, bias_px: float = 0.0) -> Combined:
     """Refine from every start, keep the lowest objective, then settle the twisted-pair
     ambiguity (Sampson error cannot tell R from R rotated 180 deg about t) by cheirality.
 
@@ -268,7 +298,8 @@ def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray 
     difference under noise_px^2 * chi2_3(90%) / 2) is a minimum the data cannot exclude; its
     angle to the best one (up to the twisted pair) is reported as ambiguity_deg."""
     fits = {name: refine(c, r0, t0, r_prior, prior_sigma_deg, prior_weight, scale_px,
-                         noise_px=noise_px, time_offset=time_offset) for name, (r0, t0) in starts.items()}
+                         noise_px=noise_px, time_offset=time_offset, bias_px=bias_px)
+            for name, (r0, t0) in starts.items()}
     name = min(fits, key=lambda k: fits[k].objective)
     best = fits[name]
     r, t, delay, it = best.R, best.t, best.delay, best.iterations
@@ -302,7 +333,8 @@ def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray 
                     median_sampson_all_px=float(np.median(d)) if len(d) else float("nan"),
                     cheirality_ratio=cheir, iterations=it, reasons=tuple(reasons),
                     cov=_carry(q, best.cov), cov_data=_carry(q, best.cov_data), n_blocks=best.n_blocks,
-                    ambiguity_deg=float(ambiguity))
+                    ambiguity_deg=float(ambiguity), cov_statistical=_carry(q, best.cov_statistical),
+                    cov_bias_per_px2=_carry(q, best.cov_bias_per_px2))
 
 
 def _carry(q: np.ndarray, cov: np.ndarray) -> np.ndarray:

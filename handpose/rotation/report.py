@@ -46,6 +46,11 @@ class RotationReport:
     of R free (a narrow or weak pair) and the 3D prior decides it; ambiguity_deg: another
     minimum the data cannot exclude; refused: why the pair must not be trusted whatever its
     predicted error (too few frames, a failed check); notes: plain-language remarks.
+    covariance: (3, 3) rad^2 of the combined R's left tangent (R = exp(d) R_hat);
+    covariance_parts: its statistical part and its bias part per px^2 of uncertainty.BIAS_PX
+    (what the sweep's calibration fits). baseline_check_deg: angle between the fitted
+    translation direction and the one the hand's rough positions imply (large: a false
+    minimum, see estimate._baseline_check_deg).
     """
     method: str
     R: np.ndarray
@@ -76,6 +81,9 @@ class RotationReport:
     ambiguity_deg: float = 0.0
     refused: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
+    baseline_check_deg: float = float("nan")
+    covariance: np.ndarray | None = None
+    covariance_parts: dict[str, np.ndarray] | None = None
 
     def acceptable(self, max_deg: float | None = None, *, min_inlier_ratio: float = 0.4,
                    max_sampson_px: float = 4.0, max_angle_to_3d_deg: float = 60.0) -> bool:

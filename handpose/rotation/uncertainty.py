@@ -24,6 +24,10 @@ import numpy as np
 COVERAGE = 0.90
 """The quantile every predicted error aims at: the true error is below it this often."""
 
+BIAS_PX = 2.0
+"""Fixed 2D offset per joint and view (px per image axis) propagated into the covariance
+(refine's _sandwich): the estimator's bias that the residuals cannot show (fitted on the sweep)."""
+
 KAPPA = 1.0
 """Factor on the sandwich covariance's 90 % quantile (fitted on the sweep)."""
 
