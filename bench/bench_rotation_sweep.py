@@ -94,7 +94,8 @@ def _run(meta: dict, p: SyntheticPair, **kw) -> dict:
     r, rep = estimate_rotation(**p.inputs(), **kw)
     sec = time.perf_counter() - t0
     err = {k: (float(rotation_angle(v, p.R_true)) if v is not None else None) for k, v in rep.rotations.items()}
-    return {**meta, "angle_deg": round(p.angle_deg, 2), "delay": round(p.delay, 3), "method": rep.method,
+    return {**meta, "angle_deg": round(p.angle_deg, 2), "est_angle_deg": float(rotation_angle(r)),
+            "delay": round(p.delay, 3), "method": rep.method,
             "error_deg": float(rotation_angle(r, p.R_true)), "errors_deg": err,
             "predicted_deg": rep.predicted_error_deg, "predicted_2d_deg": rep.predicted_error_2d_deg,
             "ambiguity_deg": rep.ambiguity_deg, "leans_on_3d": rep.leans_on_3d,
@@ -124,37 +125,56 @@ def _quantiles(cov: np.ndarray) -> np.ndarray:
 
 
 def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
-    """The (BIAS_PX, KAPPA, FLOOR_DEG) with the smallest median prediction whose coverage on the
-    unrefused combined pairs is >= target, from each pair's two covariance parts."""
-    use = [r for r in rows if r["method"] == "combined" and r["frames"] >= uncertainty.MIN_FRAMES
-           and r["cov_statistical"] is not None]
+    """Fit the predicted error's constants on the unrefused combined pairs, from each pair's two
+    covariance parts and its estimated angle: on the wide pairs (>= NARROW_DEG + 15 apart) the
+    (BIAS_PX, KAPPA, FLOOR_DEG) with the smallest median prediction whose coverage is >= target;
+    then on the narrow pairs (<= NARROW_DEG) the smallest NARROW_FLOOR_DEG with coverage >= target."""
+    every = [r for r in rows if r["method"] == "combined" and r["cov_statistical"] is not None]
+    use = [r for r in every if r["frames"] >= uncertainty.MIN_FRAMES]
     stat = np.array([r["cov_statistical"] for r in use])
     bias = np.array([r["cov_bias_per_px2"] for r in use])
     amb = np.array([r["ambiguity_deg"] for r in use])
     err = np.array([r["error_deg"] for r in use])
+    ang = np.array([r.get("est_angle_deg", r["angle_deg"]) for r in use])
+    wide, narrow = ang >= uncertainty.NARROW_DEG + 15.0, ang <= uncertainty.NARROW_DEG
     best = None
-    for b in np.arange(0.0, 6.01, 0.25):
+    for b in np.arange(0.0, 6.01, 0.5):
         q = _quantiles(stat + b ** 2 * bias)
-        for kappa in (1.0, 1.25, 1.5, 2.0, 2.5, 3.0):
-            for floor in np.arange(0.0, 4.01, 0.25):
-                pred = np.hypot(kappa * q, floor) + amb
-                cov = float(np.mean(err <= pred))
-                if cov >= target:
-                    cand = (float(np.median(pred)), float(b), kappa, float(floor), cov)
+        for kappa in np.arange(1.0, 5.01, 0.25):
+            for fl in np.arange(0.0, 8.01, 0.5):
+                pred = np.hypot(kappa * q, fl) + amb
+                if np.mean(err[wide] <= pred[wide]) >= target:
+                    cand = (float(np.median(pred[wide])), float(b), kappa, float(fl))
                     if best is None or cand[0] < best[0]:
                         best = cand
                     break
     assert best is not None, "no calibration reaches the target coverage"
-    _, b, kappa, floor, cov = best
-    by_frames = {}
-    for n in FRAMES:  # coverage per frame count with the fitted constants, refused pairs too
-        sel = [r for r in rows if r["method"] == "combined" and r["frames"] == n and r["cov_statistical"] is not None]
-        if sel:
-            q = _quantiles(np.array([r["cov_statistical"] for r in sel]) + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))
-            pred = np.hypot(kappa * q, floor) + np.array([r["ambiguity_deg"] for r in sel])
-            by_frames[n] = float(np.mean(np.array([r["error_deg"] for r in sel]) <= pred))
-    return {"bias_px": b, "kappa": kappa, "floor_deg": floor, "median_predicted_deg": best[0], "coverage": cov,
-            "target": target, "n_pairs": len(use), "coverage_by_frames": by_frames}
+    _, b, kappa, fl = best
+    q = _quantiles(stat + b ** 2 * bias)
+    nfl = next(f for f in np.arange(0.0, 90.01, 0.5)
+               if np.mean(err[narrow] <= np.hypot(kappa * q[narrow], f) + amb[narrow]) >= target)
+    fit = {"BIAS_PX": b, "KAPPA": kappa, "FLOOR_DEG": fl, "NARROW_FLOOR_DEG": float(nfl)}
+    def predict(sel: list[dict]) -> np.ndarray:
+        qs = _quantiles(np.array([r["cov_statistical"] for r in sel]) + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))
+        floors = np.array([uncertainty.floor_deg(r.get("est_angle_deg", r["angle_deg"]), fl, nfl) for r in sel])
+        return np.hypot(kappa * qs, floors) + np.array([r["ambiguity_deg"] for r in sel])
+
+    pred = predict(use)
+    below = [r for r in every if r["frames"] < uncertainty.MIN_FRAMES]  # what refusing spares
+    by = {"below_min_frames": float(np.mean(np.array([r["error_deg"] for r in below]) <= predict(below)))
+          if below else None}
+    for key, values in (("frames", FRAMES), ("angle_bin", ANGLES), ("kind", ("generator", "headset1", "headset2"))):
+        by[key] = {}
+        for v in values:
+            s = np.array([r[key] == v for r in use])
+            if s.any():
+                by[key][v] = round(float(np.mean(err[s] <= pred[s])), 3)
+    return {"fit": fit, "coverage": float(np.mean(err <= pred)),
+            "coverage_wide": float(np.mean(err[wide] <= pred[wide])),
+            "coverage_narrow": float(np.mean(err[narrow] <= pred[narrow])),
+            "median_predicted_wide_deg": float(np.median(pred[wide])),
+            "median_predicted_narrow_deg": float(np.median(pred[narrow])), "target": target,
+            "n_pairs": len(use), "n_wide": int(wide.sum()), "n_narrow": int(narrow.sum()), "coverage_by": by}
 
 
 def main() -> None:
@@ -174,27 +194,29 @@ def main() -> None:
             print(f"  {i + 1}/{len(pairs)} ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.calibrate:
         cal = _calibrate(rows)
-        print(f"fitted on {cal['n_pairs']} pairs: BIAS_PX = {cal['bias_px']}, KAPPA = {cal['kappa']}, "
-              f"FLOOR_DEG = {cal['floor_deg']} "
-              f"(coverage {cal['coverage']:.1%}, median predicted {cal['median_predicted_deg']:.2f} deg); "
-              f"coverage by frames: {cal['coverage_by_frames']}")
+        print(f"fitted on {cal['n_pairs']} pairs ({cal['n_wide']} wide, {cal['n_narrow']} narrow): {cal['fit']} "
+              f"(coverage {cal['coverage']:.1%}, median predicted {cal['median_predicted_wide_deg']:.2f} deg wide, "
+              f"{cal['median_predicted_narrow_deg']:.2f} deg narrow); "
+              f"coverage by frames and angle: {cal['coverage_by']}")
         write_json("rotation_calibration.json", _finite({"machine": machine(), "seed": seed,
                                                  "command": "python bench/bench_rotation_sweep.py --calibrate",
                                                  "constants_in_use": _constants(), "fit": cal, "pairs": rows}))
         return
     # RANSAC variants on the 80-frame generator pairs (same pairs, same everything else).
+    # The default (magsac) rows are the sweep's own.
     variants: dict[str, list[dict]] = {v: [] for v in VARIANTS}
-    for meta, p in pairs:
+    for (meta, p), row in zip(pairs, rows):
         if meta["kind"] == "generator" and meta["frames"] == 80:
             for v in VARIANTS:
-                variants[v].append(_run(meta, p, ransac=v))
+                variants[v].append(row if v == "magsac" else _run(meta, p, ransac=v))
     wall = time.perf_counter() - t0
     _report(rows, variants, wall, seed, args.pairs)
 
 
 def _constants() -> dict:
-    return {k: getattr(uncertainty, k) for k in ("COVERAGE", "BIAS_PX", "KAPPA", "FLOOR_DEG", "THREE_D_BIAS_DEG",
-                                                 "MIN_FRAMES", "LEAN_RATIO", "DEFAULT_MAX_DEG")}
+    return {k: getattr(uncertainty, k) for k in ("COVERAGE", "BIAS_PX", "KAPPA", "FLOOR_DEG", "NARROW_DEG",
+                                                 "NARROW_FLOOR_DEG", "THREE_D_BIAS_DEG", "MIN_FRAMES",
+                                                 "LEAN_RATIO", "DEFAULT_MAX_DEG")}
 
 
 def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed: int, per_cell: int) -> None:
@@ -225,7 +247,8 @@ def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed
     unrefused = [r for r in rows if not r["refused"]]
     summary = {
         "pairs": len(rows), "coverage_all": _covered(rows), "coverage_unrefused": _covered(unrefused),
-        "coverage_generator": _covered(gen), "coverage_headset": _covered([r for r in rows if r["kind"] != "generator"]),
+        "coverage_generator": _covered(gen),
+        "coverage_headset": _covered([r for r in rows if r["kind"] != "generator"]),
         "median_error_deg": float(np.median([r["error_deg"] for r in rows])),
         "median_predicted_deg": float(np.median([r["predicted_deg"] for r in rows])),
         "accepted_fraction": len(accepted) / len(rows), "wrong_yes": len(wrong_yes),
@@ -235,7 +258,8 @@ def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed
         "leans_on_3d_fraction": float(np.mean([r["leans_on_3d"] for r in rows])),
         "median_seconds": float(np.median([r["seconds"] for r in rows])), "wall_seconds": wall}
     print(f"coverage {summary['coverage_all']:.1%} of all {len(rows)} pairs ({summary['coverage_unrefused']:.1%} "
-          f"of the unrefused; generator {summary['coverage_generator']:.1%}, headset {summary['coverage_headset']:.1%}); "
+          f"of the unrefused; generator {summary['coverage_generator']:.1%}, "
+          f"headset {summary['coverage_headset']:.1%}); "
           f"acceptable() at {limit:g} deg: {summary['accepted_fraction']:.0%} accepted, {len(wrong_yes)} wrong yes "
           f"(worst accepted error {summary['worst_accepted_error_deg']:.2f} deg); refused "
           f"{summary['refused_fraction']:.0%}; leaning on 3D {summary['leans_on_3d_fraction']:.0%}; "

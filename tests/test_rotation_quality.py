@@ -119,9 +119,9 @@ def test_cycle_consistency_repairs_a_corrupted_pair_among_three_cameras():
     rng = np.random.default_rng(3)
     c0, c1, centre = generator_cameras(rng, 70)
     _, c2, _ = generator_cameras(np.random.default_rng(4), 60)
-    # Put camera 2 at 60 deg from camera 1 and looking at the same hand (rotate c1 about the hand).
+    # Put camera 2 at 110 deg from camera 1 and looking at the same hand (rotate c1 about the hand).
     from handpose.rotation.synthetic import Camera
-    turn = axis_angle_to_matrix(np.array([0.0, 1.0, 0.2]), 60.0)
+    turn = axis_angle_to_matrix(np.array([0.0, 1.0, 0.2]), 110.0)
     c2 = Camera(c1.K, c1.R @ turn.T, c1.t)  # x_c2 = c1.R turn^T x_w + t: camera 1 turned about the origin
     cams = [c0, c1, c2]
     bad = Noise(white_px=12.0, outlier_frac=0.3, wrong_hand_frac=0.3)
@@ -136,8 +136,8 @@ def test_cycle_consistency_repairs_a_corrupted_pair_among_three_cameras():
     before = rotation_angle(est[(0, 2)], truth[(0, 2)])
     cyc = cycle_errors_deg(est)[(0, 1, 2)]
     out = average_rotations(est, preds)
-    assert cyc > 10.0 and before > 10.0
-    assert out.inconsistent == ((0, 2),)
+    assert cyc > 10.0 and before > 10.0, (cyc, before)
+    assert out.inconsistent == ((0, 2),), (preds, out.residual_deg, cyc)
     after = rotation_angle(out.pairs[(0, 2)], truth[(0, 2)])
     assert after < 0.5 * before and after <= out.predicted_error_deg[(0, 2)]
     for k in ((0, 1), (1, 2)):  # the good pairs are left where they were, within their errors

@@ -20,6 +20,7 @@ numpy + OpenCV only (the shared package's dependency set; no scipy, no torch).
 """
 
 from handpose.crop import crop_to_full, invert_affine
+from handpose.rotation.averaging import Averaged, average_rotations, cycle_errors_deg, estimate_rotations
 from handpose.rotation.epipolar import Epipolar, rotation_from_epipolar, sampson_distance
 from handpose.rotation.estimate import estimate_rotation
 from handpose.rotation.refine import Combined
@@ -31,4 +32,5 @@ __all__ = [
     "so3_log", "so3_exp", "robust_mean_rotation", "invert_affine", "crop_to_full",
     "sampson_distance", "Rotation3D", "Epipolar", "Combined", "RotationReport",
     "rotation_from_3d", "rotation_from_epipolar", "estimate_rotation",
+    "Averaged", "average_rotations", "cycle_errors_deg", "estimate_rotations",
 ]

@@ -31,9 +31,10 @@ class Averaged:
     """The consistent rotations. absolute: (C, 3, 3), x_c = A_c @ x_ref; pairs: (i, j) ->
     A_j @ A_i.T (x_j = R @ x_i) for every measured pair; residual_deg: angle between each
     measured and consistent pair rotation; predicted_error_deg: the consistent pair's predicted
-    error (the better of its own and the chain through the others); inconsistent: pairs whose
-    residual exceeds what their and the others' predicted errors allow (replaced by the
-    consistent rotation); cycles_deg: (i, j, k) -> closure angle of the measured rotations,
+    error (the better of its own and the chain through the others); inconsistent: pairs
+    farther from the consistent rotation than the best two-pair chain through another camera
+    allows (its predicted error), i.e. the others say the pair is wrong; their rotation is
+    replaced by the consistent one; cycles_deg: (i, j, k) -> closure angle of the measured rotations,
     angle(R_ik^T R_jk R_ij), for every measured triangle."""
     absolute: np.ndarray
     pairs: dict[tuple[int, int], np.ndarray]
@@ -122,9 +123,10 @@ def average_rotations(rotations: Mapping[tuple[int, int], np.ndarray],
     inconsistent = []
     consistent_pred = {}
     for k in rotations:
+        # Inconsistent: farther from the consistent rotation than the other pairs' own chain
+        # allows (their 90 % bound), whatever the pair's own prediction says.
         other = chain.get(k, float("inf"))
-        allowed = np.hypot(pred[k], other) if np.isfinite(other) else float("inf")
-        bad = k not in edges or residual[k] > allowed
+        bad = k not in edges or residual[k] > other
         if bad and np.isfinite(other):
             inconsistent.append(k)
             consistent_pred[k] = other

@@ -12,8 +12,8 @@ from handpose.rotation.epipolar import correspondences, rotation_from_epipolar
 from handpose.rotation.refine import combined
 from handpose.rotation.report import RotationReport
 from handpose.rotation.route3d import rotation_from_3d
-from handpose.rotation.uncertainty import (BIAS_PX, LEAN_RATIO, MIN_FRAMES, THREE_D_BIAS_DEG, error_quantile_deg,
-                                           predicted_error_deg)
+from handpose.rotation.uncertainty import (BIAS_PX, LEAN_RATIO, MIN_FRAMES, NARROW_DEG, THREE_D_BIAS_DEG,
+                                           error_quantile_deg, floor_deg, predicted_error_deg)
 
 
 _METHODS = ("auto", "3d_robust", "3d_chordal", "3d_kabsch_all", "2d_epipolar", "combined")
@@ -169,8 +169,13 @@ def _prediction(chosen: str, comb, n_covisible: int, ok: bool) -> dict[str, Any]
         refused.append(f"the {chosen} estimate failed its checks (see degenerate)")
     out: dict[str, Any] = dict(predicted_error_deg=inf, predicted_error_2d_deg=inf)
     if chosen == "combined" and comb is not None:
-        pred = predicted_error_deg(comb.cov, comb.ambiguity_deg)
-        pred_2d = predicted_error_deg(comb.cov_data, comb.ambiguity_deg)
+        angle = float(rotation_angle(comb.R))
+        pred = predicted_error_deg(comb.cov, comb.ambiguity_deg, angle)
+        pred_2d = predicted_error_deg(comb.cov_data, comb.ambiguity_deg, angle)
+        if angle < NARROW_DEG:
+            notes.append(f"narrow pair ({angle:.0f} deg apart < {NARROW_DEG:.0f}): a small bias of the hand "
+                         f"predictions can pull the epipolar fit into a false minimum; predicted error "
+                         f"floored at {floor_deg(angle):.0f} deg")
         lean = not error_quantile_deg(comb.cov_data) <= LEAN_RATIO * error_quantile_deg(comb.cov)
         if lean:
             notes.append(f"the images alone fix R only to {pred_2d:.1f} deg (a narrow or weak pair): the 3D "

@@ -17,7 +17,7 @@ import numpy as np
 
 from handpose.rotation.epipolar import (Correspondences, bearings, fundamental, linear_translation,
                                         sampson_distance, skew)
-from handpose.rotation.so3 import EPS as _EPS, so3_exp, so3_log
+from handpose.rotation.so3 import EPS as _EPS, so3_log
 
 
 @dataclass(frozen=True, eq=False)

@@ -119,7 +119,8 @@ def _smooth(rng: np.random.Generator, times: np.ndarray, dims: int, amp: float,
     out = np.zeros((len(times), dims))
     for _ in range(3):
         w = 2 * np.pi / rng.uniform(*periods, size=dims)
-        out += rng.normal(scale=amp / np.sqrt(3), size=dims) * np.sin(np.outer(times, w) + rng.uniform(0, 2 * np.pi, dims))
+        phase = rng.uniform(0, 2 * np.pi, dims)
+        out += rng.normal(scale=amp / np.sqrt(3), size=dims) * np.sin(np.outer(times, w) + phase)
     return out
 
 
@@ -225,7 +226,8 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
     bad = np.nonzero(rng.random(n) < noise.outlier_frac)[0]
     for i in bad:
         p, q, conf = (p1, q1, conf1) if rng.random() < 0.5 else (p2, q2, conf2)
-        p[i] = p[i].mean(0) + rng.normal(scale=40.0, size=2) + rng.permutation(p[i] - p[i].mean(0)) * rng.uniform(0.5, 1.5)
+        centre_i = p[i].mean(0)
+        p[i] = centre_i + rng.normal(scale=40.0, size=2) + rng.permutation(p[i] - centre_i) * rng.uniform(0.5, 1.5)
         q[i] = (q[i] - q[i, :1]) @ axis_angle_to_matrix(rng.normal(size=3), rng.uniform(30, 180)).T
         conf[i] = rng.uniform(0.3, 0.9)
     # Wrong hand: one view reports the other hand (mirrored, 15-25 cm to the side), coherent

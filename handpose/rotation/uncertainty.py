@@ -24,20 +24,28 @@ import numpy as np
 COVERAGE = 0.90
 """The quantile every predicted error aims at: the true error is below it this often."""
 
-BIAS_PX = 2.0
+BIAS_PX = 0.0
 """Fixed 2D offset per joint and view (px per image axis) propagated into the covariance
 (refine's _sandwich): the estimator's bias that the residuals cannot show (fitted on the sweep)."""
 
-KAPPA = 1.0
+KAPPA = 3.25
 """Factor on the sandwich covariance's 90 % quantile (fitted on the sweep)."""
 
-FLOOR_DEG = 1.0
+FLOOR_DEG = 4.0
 """Error floor added in quadrature, degrees (fitted on the sweep): the bias part."""
+
+NARROW_DEG = 60.0
+"""Cameras less than this far apart (the estimated rotation's angle) form a narrow pair."""
+
+NARROW_FLOOR_DEG = 21.5
+"""Error floor of a narrow pair (fitted on the sweep): there a per-view bias of the hand
+predictions can move the images' best fit into a false minimum (the epipole inside the
+hand) that looks well determined, which no curvature shows."""
 
 THREE_D_BIAS_DEG = 60.0
 """Predicted error of a 3D-only estimate: two per-view tilts of up to 35 degrees."""
 
-MIN_FRAMES = 30
+MIN_FRAMES = 40
 """Co-visible frames below which a pair is refused (measured on the sweep: below it the
 predicted error stops covering the true one)."""
 
@@ -46,6 +54,8 @@ LEAN_RATIO = 1.5
 
 DEFAULT_MAX_DEG = 10.0
 """`RotationReport.acceptable()`'s threshold on the predicted error when the caller gives none."""
+
+_RAMP_DEG = 15.0
 
 _Z = {0.5: 0.0, 0.8: 0.8416, 0.9: 1.2816, 0.95: 1.6449, 0.99: 2.3263}
 
@@ -70,11 +80,21 @@ def error_quantile_deg(cov: np.ndarray | None, q: float = COVERAGE) -> float:
     return float(np.degrees(np.sqrt(c * chi)))
 
 
-def predicted_error_deg(cov: np.ndarray | None, ambiguity_deg: float = 0.0,
-                        kappa: float = KAPPA, floor_deg: float = FLOOR_DEG) -> float:
+def floor_deg(angle_deg: float, floor: float = FLOOR_DEG, narrow_floor: float = NARROW_FLOOR_DEG,
+              narrow_deg: float = NARROW_DEG) -> float:
+    """The error floor (degrees) for cameras angle_deg apart: narrow_floor up to narrow_deg,
+    floor from narrow_deg + 15 on, linear between (no jump for a pair on the boundary)."""
+    frac = float(np.clip((angle_deg - narrow_deg) / _RAMP_DEG, 0.0, 1.0))
+    return float(narrow_floor + frac * (floor - narrow_floor))
+
+
+def predicted_error_deg(cov: np.ndarray | None, ambiguity_deg: float = 0.0, angle_deg: float = 180.0,
+                        kappa: float = KAPPA, floor: float | None = None) -> float:
     """Calibrated predicted error (degrees) of a combined estimate from its covariance (3, 3)
-    rad^2: sqrt((kappa * q90)^2 + floor^2) + ambiguity. inf when cov is missing/infinite."""
+    rad^2 and the estimated angle between the cameras: sqrt((kappa * q90)^2 + floor^2) +
+    ambiguity, floor from `floor_deg` unless given. inf when cov is missing/infinite."""
     q90 = error_quantile_deg(cov)
     if not np.isfinite(q90):
         return float("inf")
-    return float(np.hypot(kappa * q90, floor_deg) + ambiguity_deg)
+    f = floor_deg(angle_deg) if floor is None else floor
+    return float(np.hypot(kappa * q90, f) + ambiguity_deg)
