@@ -126,7 +126,7 @@ def _quantiles(cov: np.ndarray) -> np.ndarray:
 
 def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
     """Fit the predicted error's constants on the unrefused combined pairs, from each pair's two
-    covariance parts and its estimated angle: on the wide pairs (>= NARROW_DEG + 15 apart) the
+    covariance parts and its estimated angle: on the wide pairs (>= NARROW_DEG + RAMP_DEG apart) the
     (BIAS_PX, KAPPA, FLOOR_DEG) with the smallest median prediction whose coverage is >= target;
     then on the narrow pairs (<= NARROW_DEG) the smallest NARROW_FLOOR_DEG with coverage >= target."""
     every = [r for r in rows if r["method"] == "combined" and r["cov_statistical"] is not None]
@@ -136,7 +136,7 @@ def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
     amb = np.array([r["ambiguity_deg"] for r in use])
     err = np.array([r["error_deg"] for r in use])
     ang = np.array([r.get("est_angle_deg", r["angle_deg"]) for r in use])
-    wide, narrow = ang >= uncertainty.NARROW_DEG + 15.0, ang <= uncertainty.NARROW_DEG
+    wide, narrow = ang >= uncertainty.NARROW_DEG + uncertainty.RAMP_DEG, ang <= uncertainty.NARROW_DEG
     best = None
     for b in np.arange(0.0, 6.01, 0.5):
         q = _quantiles(stat + b ** 2 * bias)

@@ -125,7 +125,7 @@ def test_opencv_recover_pose_direction_is_x2_equals_R_x1_plus_t(rng):
 
 
 def test_2d_and_combined_exact_on_noise_free_correspondences(rng):
-    x1, x2, uv1, uv2 = _scene(rng)
+    x1, x2, uv1, uv2 = _scene(rng, n=40)
     # 3D predictions deliberately 20 degrees off: the images must win.
     tilt = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), 20.0)
     r, rep = estimate_rotation(x1, x2 @ tilt.T, uv1=uv1, uv2=uv2, K1=K1, K2=K2)
@@ -136,7 +136,10 @@ def test_2d_and_combined_exact_on_noise_free_correspondences(rng):
     assert np.allclose(rep.translation_dir, t_true / np.linalg.norm(t_true), atol=1e-4)
     assert rep.inlier_ratio == 1.0 and rep.median_sampson_px < 1e-3
     assert rep.angle_combined_3d_deg == pytest.approx(20.0, abs=0.5)
-    assert rep.acceptable() and not rep.acceptable(max_angle_to_3d_deg=10.0)  # noqa
+    # 40 degrees apart is a narrow pair: its predicted error is floored (uncertainty.py), so the
+    # default threshold says no; a caller who tolerates more gets a yes, unless the old checks fail.
+    assert rep.predicted_error_deg >= 20.0 and not rep.acceptable()
+    assert rep.acceptable(max_deg=30.0) and not rep.acceptable(max_deg=30.0, max_angle_to_3d_deg=10.0)
     json.dumps(rep.to_dict(), allow_nan=False)
 
 

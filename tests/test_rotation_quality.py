@@ -156,7 +156,7 @@ def test_averaging_finds_a_confident_wrong_pair_among_four_cameras():
     truth = dict((k, a[k[1]] @ a[k[0]].T) for k in est)
     est[(1, 3)] = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), 30.0) @ est[(1, 3)]  # confidently wrong
     out = average_rotations(est, {k: 4.0 for k in est})
-    assert out.inconsistent == ((1, 3),)
+    assert out.inconsistent == ((1, 3),), out.residual_deg
     assert rotation_angle(out.pairs[(1, 3)], truth[(1, 3)]) < 3.0
     assert all(rotation_angle(out.pairs[k], truth[k]) < 3.0 for k in est)
 
@@ -194,3 +194,28 @@ def test_real_pairs_median_and_coverage():
         covered.append(err <= rep.predicted_error_deg)
     assert np.median(errs) <= 4.0, errs
     assert all(covered), (errs, covered)
+
+
+@pytest.mark.skipif(not REAL.exists(), reason=f"real multi-view capture not found at {REAL} "
+                                              f"(set S2DHAND_SHARED to the shared folder)")
+def test_real_four_cameras_averaged_jointly():
+    from handpose.rotation import estimate_rotations
+
+    data = np.load(REAL)
+    w, h = (float(v) for v in data["image_size_wh"])
+    uv = data["img_landmarks_norm"][..., :2].astype(np.float64) * np.array([w, h])
+    n_cam, n = uv.shape[:2]
+    j = np.full((n_cam, n, 21, 3), np.nan)
+    for a, b in data["pairs"]:  # each camera's world landmarks, from the pairs it is in
+        frames = data[f"pair_{a}_{b}_frames"].astype(np.int64)
+        j[a, frames] = data[f"pair_{a}_{b}_world_1"]
+        j[b, frames] = data[f"pair_{a}_{b}_world_2"]
+    views = {c: {"j": j[c], "uv": uv[c], "K": data["K"][c], "frame_times": np.arange(n, dtype=float)}
+             for c in range(n_cam)}
+    out, reports = estimate_rotations(views)
+    errs = {tuple(map(int, (a, b))): rotation_angle(out.pairs[(int(a), int(b))], data[f"pair_{a}_{b}_R"])
+            for a, b in data["pairs"]}
+    assert len(reports) == 6 and max(out.cycles_deg.values()) > 1.0  # measured pairs do not close
+    assert cycle_errors_deg(out.pairs) and max(cycle_errors_deg(out.pairs).values()) < 1e-6
+    assert np.median(list(errs.values())) <= 4.0, errs
+    assert all(errs[k] <= out.predicted_error_deg[k] for k in errs), (errs, out.predicted_error_deg)

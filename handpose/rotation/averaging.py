@@ -90,7 +90,7 @@ def average_rotations(rotations: Mapping[tuple[int, int], np.ndarray],
     edges = [k for k in rotations if np.isfinite(pred[k]) and k[0] != k[1]]
     cams = sorted({c for k in rotations for c in k} | {reference})
     index = {c: n for n, c in enumerate(cams)}
-    sigma = {k: max(pred[k], 0.1) * _Q90_TO_SIGMA for k in edges}
+    sigma = {k: np.radians(max(pred[k], 0.1) * _Q90_TO_SIGMA) for k in edges}  # rad, like log()
     absolute = _spanning_tree(rotations, edges, sigma, cams, index, reference)
     w_robust = {k: 1.0 for k in edges}
     for _ in range(iters):

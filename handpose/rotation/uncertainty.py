@@ -55,7 +55,10 @@ LEAN_RATIO = 1.5
 DEFAULT_MAX_DEG = 10.0
 """`RotationReport.acceptable()`'s threshold on the predicted error when the caller gives none."""
 
-_RAMP_DEG = 15.0
+RAMP_DEG = 30.0
+"""The floor fades from NARROW_FLOOR_DEG to FLOOR_DEG over this many degrees above NARROW_DEG:
+the estimated angle of a narrow pair can itself be off by about its floor (a 56 deg pair was
+estimated 71 deg apart, 19 deg wrong, on the sweep), so a sharper edge would let it through."""
 
 _Z = {0.5: 0.0, 0.8: 0.8416, 0.9: 1.2816, 0.95: 1.6449, 0.99: 2.3263}
 
@@ -82,9 +85,9 @@ def error_quantile_deg(cov: np.ndarray | None, q: float = COVERAGE) -> float:
 
 def floor_deg(angle_deg: float, floor: float = FLOOR_DEG, narrow_floor: float = NARROW_FLOOR_DEG,
               narrow_deg: float = NARROW_DEG) -> float:
-    """The error floor (degrees) for cameras angle_deg apart: narrow_floor up to narrow_deg,
-    floor from narrow_deg + 15 on, linear between (no jump for a pair on the boundary)."""
-    frac = float(np.clip((angle_deg - narrow_deg) / _RAMP_DEG, 0.0, 1.0))
+    """The error floor (degrees) for cameras angle_deg apart (the estimated rotation's angle):
+    narrow_floor up to narrow_deg, floor from narrow_deg + RAMP_DEG on, linear between."""
+    frac = float(np.clip((angle_deg - narrow_deg) / RAMP_DEG, 0.0, 1.0))
     return float(narrow_floor + frac * (floor - narrow_floor))
 
 
