@@ -2,12 +2,13 @@
 
     .venv/bin/python bench/bench_rotation.py [PATH.npz]
 
-PATH defaults to ../shared/data/multiview_real/mediapipe_4cams.npz beside the repo root
+PATH defaults to data/multiview_real/mediapipe_4cams.npz under $S2DHAND_SHARED, else under
+../shared beside the repo root
 (MediaPipe Hands predictions on four calibrated RealSense cameras; see its README). For each
 of the six camera pairs, the geodesic error in degrees against the calibrated rotation of:
 3D chordal mean (the paper's initialisation), 3D robust mean, 3D one-shot Kabsch, 2D
-epipolar (RANSAC essential matrix), combined (robust Sampson refinement with a weak 3D
-prior), and combined with the capture delay fitted too (the frame numbers as times); beside
+epipolar (MAGSAC++ essential matrix; classic RANSAC beside it in the JSON), combined (robust
+Sampson refinement with a weak 3D prior), and combined with the capture delay fitted too (the frame numbers as times); beside
 them the report's predicted error of the combined + delay estimate (covered: true error <=
 predicted), its acceptable() at the default threshold, and the six pairs made cycle
 consistent by joint rotation averaging over the four cameras (handpose.rotation.averaging).
@@ -43,6 +44,7 @@ def shared_dir() -> Path:
 
 DEFAULT = shared_dir() / "data" / "multiview_real" / "mediapipe_4cams.npz"
 ESTIMATES = ("3d_chordal", "3d_robust", "3d_kabsch_all", "2d_epipolar", "combined", "combined_sync")
+CLASSIC = ("2d_epipolar_classic_ransac", "combined_sync_classic_ransac")  # ransac="ransac" instead of MAGSAC++
 
 
 def _pair_inputs(data: np.lib.npyio.NpzFile, a: int, b: int) -> dict:
@@ -120,9 +122,12 @@ def main() -> None:
         t1 = time.perf_counter()
         r_sync, rep_sync = estimate_rotation(x["j1"], x["j2"], frame_times=x["frames"], **common)
         t2 = time.perf_counter()
-        rots = dict(rep.rotations) | {"combined_sync": rep_sync.rotations.get("combined")}
+        _, rep_classic = estimate_rotation(x["j1"], x["j2"], frame_times=x["frames"], ransac="ransac", **common)
+        rots = dict(rep.rotations) | {"combined_sync": rep_sync.rotations.get("combined"),
+                                      "2d_epipolar_classic_ransac": rep_classic.rotations.get("2d_epipolar"),
+                                      "combined_sync_classic_ransac": rep_classic.rotations.get("combined")}
         err = {k: (float(rotation_angle(rots[k], x["R_true"])) if rots.get(k) is not None else float("nan"))
-               for k in ESTIMATES}
+               for k in ESTIMATES + CLASSIC}
         row = {"pair": f"{a}-{b}", "frames": len(x["frames"]), **err,
                "inlier_ratio": rep.inlier_ratio, "sampson_px": rep.median_sampson_px,
                "angle_2d_3d": rep.angle_2d_3d_deg,
@@ -151,6 +156,9 @@ def main() -> None:
         row["averaged"] = float(rotation_angle(avg.pairs[k], x["R_true"]))
         row["avg_pred"] = avg.predicted_error_deg[k]
     medians = {k: float(np.nanmedian([r[k] for r in rows])) for k in ESTIMATES}
+    classic = {k: float(np.nanmedian([r[k] for r in rows])) for k in CLASSIC}
+    print(f"classic RANSAC instead of MAGSAC++: median 2D epipolar {classic[CLASSIC[0]]:.2f} deg, "
+          f"combined + delay {classic[CLASSIC[1]]:.2f} deg")
     failures = {k: int(np.sum([not np.isfinite(r[k]) for r in rows])) for k in ESTIMATES}
     table = rows + [{"pair": "median", "frames": int(np.median([r["frames"] for r in rows])), **medians,
                      **{k: float(np.nanmedian([r[k] for r in rows]))
@@ -186,10 +194,10 @@ def main() -> None:
             "3d_chordal": "per-frame Kabsch on wrist-aligned world landmarks, chordal L2 mean",
             "3d_robust": "same per-frame rotations, Weiszfeld geodesic median then Cauchy M-estimate",
             "3d_kabsch_all": "one weighted Kabsch over all frames' centred, normalised joints",
-            "2d_epipolar": "RANSAC essential matrix on normalised 2D joints + cheirality (recoverPose)",
+            "2d_epipolar": "USAC MAGSAC++ essential matrix on normalised 2D joints + cheirality (recoverPose)",
             "combined": "Cauchy-robust Sampson (px) refinement of R, t from the better start, weak 3D prior",
             "combined_sync": "combined, also fitting camera 2's capture delay from the hand's image motion"},
-        "median_error_deg": medians, "failed_pairs": failures, "best": best,
+        "median_error_deg": medians, "median_error_deg_classic_ransac": classic, "failed_pairs": failures, "best": best,
         "consistency": consistency, "coverage": {"combined_sync": cov_sync, "combined": cov_plain},
         "predicted_error_deg": {r["pair"]: r["predicted"] for r in rows},
         "acceptable": {r["pair"]: r["accepted"] for r in rows},

@@ -308,7 +308,9 @@ def combined(c: Correspondences, starts: dict[str, tuple[np.ndarray, np.ndarray 
     for other in fits.values():
         if other is not best and other.objective - best.objective < margin:
             twisted = _twist(other.R, other.t)
-            ambiguity = max(ambiguity, min(_angle_deg(other.R, r), _angle_deg(twisted, r)))
+            angle = min(_angle_deg(other.R, r), _angle_deg(twisted, r))
+            if angle > 0.5:  # the same minimum reached twice is no ambiguity
+                ambiguity = max(ambiguity, angle)
     fitted_delay = time_offset and c.v2 is not None
     u2 = c.u2 - delay * c.v2 if fitted_delay else c.u2
     x2 = c.x2
