@@ -14,10 +14,11 @@ Prints the median error and the predicted error's coverage (true error <= predic
 comparison (classic RANSAC, MAGSAC++, USAC accurate) on the 80-frame generator pairs, and
 writes bench/results/rotation_sweep.json.
 
---calibrate draws the pairs from other seeds (seed + 1000) and fits uncertainty.BIAS_PX, KAPPA
-and FLOOR_DEG (the smallest predicted errors whose coverage on pairs with >= MIN_FRAMES frames
-is >= 92 %, a margin over the 90 % claimed), printing them for handpose/rotation/uncertainty.py
-and writing bench/results/rotation_calibration.json. The reported sweep never sees them.
+--calibrate draws the pairs from other seeds (seed + 1000) and fits uncertainty.BIAS_PX, KAPPA,
+FLOOR_DEG and NARROW_FLOOR_DEG (the smallest predicted errors whose coverage on pairs with >=
+MIN_FRAMES frames is >= 90 % with 80 % confidence, wide and narrow pairs each), printing them
+for handpose/rotation/uncertainty.py and writing bench/results/rotation_calibration.json. The
+reported sweep never sees those pairs.
 """
 
 from __future__ import annotations
@@ -124,11 +125,21 @@ def _quantiles(cov: np.ndarray) -> np.ndarray:
     return np.degrees(np.sqrt(c * chi))
 
 
-def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
+def _lower_bound(hits: np.ndarray, confidence: float = 0.8) -> float:
+    """One-sided Clopper-Pearson lower confidence bound of a coverage from boolean hits."""
+    from scipy.stats import beta  # bench only: handpose stays numpy + OpenCV
+
+    k, n = int(np.sum(hits)), len(hits)
+    return 0.0 if k == 0 else float(beta.ppf(1.0 - confidence, k, n - k + 1))
+
+
+def _calibrate(rows: list[dict], target: float = 0.90) -> dict:
     """Fit the predicted error's constants on the unrefused combined pairs, from each pair's two
-    covariance parts and its estimated angle: on the wide pairs (>= NARROW_DEG + RAMP_DEG apart) the
-    (BIAS_PX, KAPPA, FLOOR_DEG) with the smallest median prediction whose coverage is >= target;
-    then on the narrow pairs (<= NARROW_DEG) the smallest NARROW_FLOOR_DEG with coverage >= target."""
+    covariance parts and its estimated angle: the (BIAS_PX, KAPPA, FLOOR_DEG, NARROW_FLOOR_DEG)
+    with the smallest median prediction on the wide pairs (>= NARROW_DEG + RAMP_DEG apart) such
+    that the coverage is >= target with 80 % confidence (Clopper-Pearson lower bound: a few
+    dozen pairs per group, and a minimal fit is optimistic in-sample) on the wide pairs, on
+    the narrow ones (<= NARROW_DEG) and on all of them (the ramp between included)."""
     every = [r for r in rows if r["method"] == "combined" and r["cov_statistical"] is not None]
     use = [r for r in every if r["frames"] >= uncertainty.MIN_FRAMES]
     stat = np.array([r["cov_statistical"] for r in use])
@@ -137,22 +148,24 @@ def _calibrate(rows: list[dict], target: float = 0.92) -> dict:
     err = np.array([r["error_deg"] for r in use])
     ang = np.array([r.get("est_angle_deg", r["angle_deg"]) for r in use])
     wide, narrow = ang >= uncertainty.NARROW_DEG + uncertainty.RAMP_DEG, ang <= uncertainty.NARROW_DEG
+    frac = np.clip((ang - uncertainty.NARROW_DEG) / uncertainty.RAMP_DEG, 0.0, 1.0)  # floor_deg's blend
     best = None
     for b in np.arange(0.0, 6.01, 0.5):
         q = _quantiles(stat + b ** 2 * bias)
         for kappa in np.arange(1.0, 5.01, 0.25):
             for fl in np.arange(0.0, 8.01, 0.5):
-                pred = np.hypot(kappa * q, fl) + amb
-                if np.mean(err[wide] <= pred[wide]) >= target:
-                    cand = (float(np.median(pred[wide])), float(b), kappa, float(fl))
-                    if best is None or cand[0] < best[0]:
-                        best = cand
-                    break
+                if _lower_bound(err[wide] <= np.hypot(kappa * q[wide], fl) + amb[wide]) < target:
+                    continue
+                for nfl in np.arange(fl, 60.01, 0.5):  # the smallest narrow floor that covers all
+                    pred = np.hypot(kappa * q, nfl + frac * (fl - nfl)) + amb
+                    if _lower_bound(err <= pred) >= target and _lower_bound(err[narrow] <= pred[narrow]) >= target:
+                        cand = (float(np.median(pred[wide])), float(np.median(pred)), float(b), float(kappa),
+                                float(fl), float(nfl))
+                        if best is None or cand[:2] < best[:2]:
+                            best = cand
+                        break
     assert best is not None, "no calibration reaches the target coverage"
-    _, b, kappa, fl = best
-    q = _quantiles(stat + b ** 2 * bias)
-    nfl = next(f for f in np.arange(0.0, 90.01, 0.5)
-               if np.mean(err[narrow] <= np.hypot(kappa * q[narrow], f) + amb[narrow]) >= target)
+    _, _, b, kappa, fl, nfl = best
     fit = {"BIAS_PX": b, "KAPPA": kappa, "FLOOR_DEG": fl, "NARROW_FLOOR_DEG": float(nfl)}
     def predict(sel: list[dict]) -> np.ndarray:
         qs = _quantiles(np.array([r["cov_statistical"] for r in sel]) + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))

@@ -11,7 +11,9 @@ shift of the whole hand and white noise per joint; the view-inconsistent part is
 that the Sampson errors match the real capture's (median about 2.5-3.5 px over all joints)), and 3D hands
 tilted by a fixed per-view rotation of 15-35 degrees (mostly about the camera's y axis),
 with per-frame jitter; some frames are outliers (2D thrown off, 3D in a random orientation)
-and some are wrong-hand detections in one view (the other hand, 15-25 cm away). Confidences
+and some are wrong-hand detections in one view (the other hand, 15-25 cm away). Each camera
+has a small radial distortion that the estimator is not told about (the real capture's
+source gives none either). Confidences
 are informative but fallible: bad frames score lower on average, not always.
 
 All numpy; every draw from the caller's Generator, so a seed gives the same pair.
@@ -50,6 +52,7 @@ class Noise:
     outlier_frac: float = 0.08     # frames thrown off in one view
     wrong_hand_frac: float = 0.05  # frames where one view detects the other hand
     max_delay_frames: float = 0.5  # |capture delay of view 2|, uniform
+    max_k1: float = 0.08           # |radial distortion k1| per camera, uniform, not given to the estimator
 
 
 @dataclass(frozen=True)
@@ -218,8 +221,9 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
     sel = vis[:n_frames]
     x1, x2, o1, o2 = x1[sel], x2[sel], o1[sel], o2[sel]
     n = len(sel)
-    p1 = _predict_2d(rng, x1, cam1.R @ o1, cam1, noise)
-    p2 = _predict_2d(rng, x2, cam2.R @ o2, cam2, noise)
+    k1s = rng.uniform(-noise.max_k1, noise.max_k1, 2)
+    p1 = _distort(_predict_2d(rng, x1, cam1.R @ o1, cam1, noise), cam1.K, k1s[0])
+    p2 = _distort(_predict_2d(rng, x2, cam2.R @ o2, cam2, noise), cam2.K, k1s[1])
     q1, q2 = _predict_3d(rng, x1, noise), _predict_3d(rng, x2, noise)
     conf1, conf2 = rng.uniform(0.7, 1.0, n), rng.uniform(0.7, 1.0, n)
     # Outlier frames: one view's detection thrown off (2D shifted and scrambled, 3D anywhere).
@@ -242,13 +246,21 @@ def synthetic_pair(rng: np.random.Generator, cam1: Camera, cam2: Camera, hand_ce
             view2 = rng.random() < 0.5
             cam, p, q, conf = (cam2, p2, q2, conf2) if view2 else (cam1, p1, q1, conf1)
             xo = other[j] @ cam.R.T + cam.t
-            p[i] = _predict_2d(rng, xo[None], cam.R @ o_other[j:j + 1], cam, noise)[0]
+            p[i] = _distort(_predict_2d(rng, xo[None], cam.R @ o_other[j:j + 1], cam, noise),
+                            cam.K, k1s[1 if view2 else 0])[0]
             q[i] = _predict_3d(rng, xo[None], noise)[0]
             conf[i] = rng.uniform(0.4, 0.95)
     jc1 = np.clip(conf1[:, None] + rng.normal(scale=0.05, size=(n, 21)), 0.05, 1.0)
     jc2 = np.clip(conf2[:, None] + rng.normal(scale=0.05, size=(n, 21)), 0.05, 1.0)
     return SyntheticPair(q1, q2, p1, p2, jc1, jc2, cam1.K, cam2.K, times[sel], r_true,
                          _rotation_angle_deg(r_true), float(delay), kind)
+
+
+def _distort(uv: np.ndarray, k: np.ndarray, k1: float) -> np.ndarray:
+    """Pixels (..., 2) through a radial distortion x_d = x (1 + k1 r^2) in normalised coordinates."""
+    c, f = k[:2, 2], np.array([k[0, 0], k[1, 1]])
+    xn = (uv - c) / f
+    return c + f * xn * (1.0 + k1 * (xn ** 2).sum(-1, keepdims=True))
 
 
 def _view(x: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:

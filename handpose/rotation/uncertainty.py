@@ -1,16 +1,22 @@
 """The predicted error of an estimate, in degrees, and the minimum number of frames.
 
 The combined route's prediction starts from the rotation's sandwich covariance at the
-optimum (`refine`: curvature of the robust cost, and the spread of the gradient over blocks of
-consecutive frames, so correlated errors within a hand and between neighbouring frames count
+optimum (`refine`: curvature of the robust cost, and the spread of the gradient over joints and
+blocks of consecutive frames, so errors shared by a joint, a hand or neighbouring frames count
 once), turned into the 90 % quantile of the rotation error |log(R_hat R_true^T)|. That figure
 alone is too optimistic on hand predictions: their errors are partly a bias that no averaging
 over frames reveals (a joint a monocular estimator always puts a little off, differently in
-each view). Two constants fitted on the synthetic sweep (bench/bench_rotation_sweep.py,
-`--calibrate`, seeds separate from those of the reported sweep) make it honest: a factor on
-the covariance's quantile and a floor added in quadrature; an ambiguity (another start's
-minimum that the data cannot exclude) adds its full angle. The six real pairs are never used
-to fit anything; they check it.
+each view). Four constants fitted on the synthetic sweep (bench/bench_rotation_sweep.py
+--calibrate, seeds separate from those of the reported sweep) make it honest: BIAS_PX, a
+fixed per-joint 2D offset propagated through the fit (refine's _sandwich); KAPPA, a factor on
+the quantile; FLOOR_DEG, a floor added in quadrature; and NARROW_FLOOR_DEG, the floor of
+pairs less than NARROW_DEG apart, where a biased fit can land in a false minimum that looks
+well determined. The fit chooses the smallest predictions with >= 92 % coverage (a margin
+over the 90 % claimed), separately on wide and narrow pairs; it put BIAS_PX at 0 (a larger
+factor and a floor covered the wide calibration pairs with smaller predictions), so the
+propagation stays available but is switched off. An ambiguity (another start's minimum that
+the data cannot exclude) adds its full angle. The six real pairs are never used to fit
+anything; they check it.
 
 The 3D-only route gets no data-driven figure: its error is the estimator's per-view bias
 (15-35 degrees per camera on real MediaPipe output), which the spread of the frames does not
