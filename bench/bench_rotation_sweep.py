@@ -152,7 +152,7 @@ def _calibrate(rows: list[dict], target: float = 0.90) -> dict:
     best = None
     for b in np.arange(0.0, 6.01, 0.5):
         q = _quantiles(stat + b ** 2 * bias)
-        for kappa in np.arange(1.0, 5.01, 0.25):
+        for kappa in np.arange(1.0, 8.01, 0.25):
             for fl in np.arange(0.0, 8.01, 0.5):
                 if _lower_bound(err[wide] <= np.hypot(kappa * q[wide], fl) + amb[wide]) < target:
                     continue

@@ -68,7 +68,7 @@ def test_cameras_5_degrees_apart_are_flagged_or_right(seed):
 
 def test_acceptable_default_threshold_and_the_callers_threshold():
     p = _pair(11, 120, 120, Noise(white_px=0.5, drift_px=0.0, bias_mm=0.0, shared_mm=0.0, outlier_frac=0.0,
-                                   wrong_hand_frac=0.0))
+                                   wrong_hand_frac=0.0, max_k1=0.0))
     r, rep = estimate_rotation(**p.inputs())
     assert rotation_angle(r, p.R_true) < 1.0
     assert rep.acceptable() is True  # default threshold uncertainty.DEFAULT_MAX_DEG
@@ -100,7 +100,7 @@ def test_error_quantile_matches_monte_carlo():
 @pytest.mark.parametrize("variant", ["ransac", "magsac", "usac_accurate", "lmeds"])
 def test_ransac_variants_recover_the_rotation(variant):
     p = _pair(21, 90, 60, Noise(white_px=1.0, drift_px=0.0, bias_mm=0.0, shared_mm=0.0, outlier_frac=0.1,
-                                 wrong_hand_frac=0.0))
+                                 wrong_hand_frac=0.0, max_k1=0.0))
     r, rep = estimate_rotation(**p.inputs(), ransac=variant)
     assert rep.method == "combined" and rotation_angle(r, p.R_true) < 2.0
     with pytest.raises(ValueError, match="ransac must be one of"):

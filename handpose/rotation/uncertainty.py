@@ -34,16 +34,16 @@ BIAS_PX = 0.0
 """Fixed 2D offset per joint and view (px per image axis) propagated into the covariance
 (refine's _sandwich): the estimator's bias that the residuals cannot show (fitted on the sweep)."""
 
-KAPPA = 3.25
+KAPPA = 5.0
 """Factor on the sandwich covariance's 90 % quantile (fitted on the sweep)."""
 
-FLOOR_DEG = 4.0
+FLOOR_DEG = 1.5
 """Error floor added in quadrature, degrees (fitted on the sweep): the bias part."""
 
 NARROW_DEG = 60.0
 """Cameras less than this far apart (the estimated rotation's angle) form a narrow pair."""
 
-NARROW_FLOOR_DEG = 21.5
+NARROW_FLOOR_DEG = 15.0
 """Error floor of a narrow pair (fitted on the sweep): there a per-view bias of the hand
 predictions can move the images' best fit into a false minimum (the epipole inside the
 hand) that looks well determined, which no curvature shows."""
