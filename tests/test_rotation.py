@@ -8,6 +8,7 @@ import pytest
 
 from handpose.geometry import axis_angle_to_matrix, mean_rotation, rotation_angle
 from handpose.crop import apply_affine, crop_to_full, invert_affine
+from handpose.rotation import uncertainty
 from handpose.rotation import (estimate_rotation, robust_mean_rotation, rotation_from_3d, rotation_from_epipolar,
                                so3_exp, so3_log)
 
@@ -138,7 +139,7 @@ def test_2d_and_combined_exact_on_noise_free_correspondences(rng):
     assert rep.angle_combined_3d_deg == pytest.approx(20.0, abs=0.5)
     # 40 degrees apart is a narrow pair: its predicted error is floored (uncertainty.py), so the
     # default threshold says no; a caller who tolerates more gets a yes, unless the old checks fail.
-    assert rep.predicted_error_deg >= 20.0 and not rep.acceptable()
+    assert rep.predicted_error_deg >= uncertainty.NARROW_FLOOR_DEG and not rep.acceptable()
     assert rep.acceptable(max_deg=30.0) and not rep.acceptable(max_deg=30.0, max_angle_to_3d_deg=10.0)
     json.dumps(rep.to_dict(), allow_nan=False)
 
