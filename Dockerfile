@@ -39,7 +39,8 @@ FROM requirements AS service-deps
 RUN --mount=type=secret,id=pipconf,target=/etc/pip.conf \
     python3 -m venv /opt/venv \
     && pip install -r /src/requirements-service.txt \
-    && pip uninstall -y pip
+    && pip uninstall -y pip setuptools \
+    && find /opt/venv -type d -name tests -prune -exec rm -rf {} +
 
 # ---- worker dependencies: torch from the CPU-only index, never the multi-GB CUDA build --------
 FROM requirements AS worker-deps
@@ -49,7 +50,8 @@ RUN --mount=type=secret,id=pipconf,target=/etc/pip.conf \
     python3 -m venv /opt/venv \
     && pip install ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} \
        -r /src/requirements-worker.txt \
-    && pip uninstall -y pip
+    && pip uninstall -y pip setuptools \
+    && find /opt/venv -type d -name tests -prune -exec rm -rf {} +
 
 # ---- service image ------------------------------------------------------------------------------
 FROM base AS service
