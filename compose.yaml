@@ -1,5 +1,5 @@
 # The service and a re-adaptation worker sharing one data folder (bundles, jobs, kept pairs).
-#   podman compose up -d   (or docker compose up -d)
+#   podman-compose up -d   (or docker compose up -d; S2DHAND_HOST_PORT=... for another port)
 #   curl -F view1=@assets/stb/BB_left_0.png -F view2=@assets/stb/BB_right_0.png \
 #        http://127.0.0.1:8000/v1/pose
 # Settings are S2DHAND_* environment variables (service/config.py); the admin token comes
@@ -14,7 +14,7 @@ services:
     image: localhost/s2dhand-service:latest
     ports:
       # Loopback only; publish on another address deliberately.
-      - "127.0.0.1:${S2DHAND_PORT:-8000}:8000"
+      - "127.0.0.1:${S2DHAND_HOST_PORT:-8000}:8000"
     environment:
       S2DHAND_DATA_DIR: /data
       # No value: taken from the shell's environment when set there, else unset (admin off).
