@@ -3,7 +3,7 @@
 #   curl -F view1=@assets/stb/BB_left_0.png -F view2=@assets/stb/BB_right_0.png \
 #        http://127.0.0.1:8000/v1/pose
 # Settings are S2DHAND_* environment variables (service/config.py); the admin token comes
-# from the shell's environment: S2DHAND_ADMIN_TOKEN=... podman compose up -d
+# from the shell's environment: S2DHAND_ADMIN_TOKEN=... podman-compose up -d
 name: s2dhand
 
 services:
