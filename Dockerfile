@@ -55,6 +55,8 @@ RUN --mount=type=secret,id=pipconf,target=/etc/pip.conf \
 
 # ---- service image ------------------------------------------------------------------------------
 FROM base AS service
+LABEL org.opencontainers.image.title="s2dhand-service" \
+      org.opencontainers.image.description="S2DHand dual-camera 3D hand pose: HTTP service (ONNX Runtime, no torch)"
 COPY --from=service-deps /opt/venv /opt/venv
 WORKDIR /app
 # The shipped bundle: a fresh data folder is seeded with it (service/config.py).
@@ -77,6 +79,8 @@ CMD ["python", "-m", "service"]
 
 # ---- worker image ---------------------------------------------------------------------------------
 FROM base AS worker
+LABEL org.opencontainers.image.title="s2dhand-worker" \
+      org.opencontainers.image.description="S2DHand re-adaptation worker (torch CPU): claims jobs from the shared data folder"
 COPY --from=worker-deps /opt/venv /opt/venv
 WORKDIR /app
 COPY models /app/models
