@@ -277,28 +277,46 @@ class Registry:
             unpacked = work / "bundle"
             unpacked.mkdir()
             extract_archive(archive, unpacked, self.max_unpacked_bytes, self.max_archive_members)
-            if not (unpacked / MANIFEST).is_file():
-                raise RegistryError("bundle_invalid", f"archive has no {MANIFEST} (a bundle folder holds it at its top)")
-            try:
-                manifest = verify_bundle(unpacked)
-            except BundleError as exc:
-                # Name the file inside the archive, not this server's scratch folder.
-                raise RegistryError("bundle_invalid", str(exc).replace(f"{unpacked}{os.sep}", "")) from exc
-            bundle_id = manifest.bundle_id
-            if not BUNDLE_ID.match(bundle_id):
-                raise RegistryError("bundle_invalid", f"{MANIFEST}: bundle_id {bundle_id!r} is not a safe folder name")
-            with self._lock:
-                target = self.bundles_dir / bundle_id
-                if target.exists():
-                    raise RegistryError("bundle_exists", f"bundle {bundle_id!r} is already stored (delete it first)")
-                os.rename(unpacked, target)
-                index = self._index()
-                index[bundle_id] = {"added": _now(), "manifest_sha256": manifest_sha256(target)}
-                atomic_write_json(self.data_dir / INDEX, index)
-                self._prune(keep_also={bundle_id})
-                return self.entry(bundle_id)
+            return self._store(unpacked)
         finally:
             shutil.rmtree(work, ignore_errors=True)
+
+    def add_bundle_dir(self, bundle_dir: Path) -> Entry:
+        """Copy a bundle folder on this machine (e.g. a finished job's export) into the store,
+        verified as an upload is; the source is left as it was."""
+        work = Path(tempfile.mkdtemp(dir=self.tmp_dir, prefix="add."))
+        try:
+            copy = work / "bundle"
+            shutil.copytree(bundle_dir, copy, symlinks=True)
+            if any(p.is_symlink() for p in copy.rglob("*")):
+                raise RegistryError("archive_unsafe", f"{bundle_dir}: holds links; a bundle is plain files")
+            return self._store(copy)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+
+    def _store(self, unpacked: Path) -> Entry:
+        """Verify a bundle folder under tmp/ and rename it into bundles/<id>/ (same file
+        system: the rename is atomic, so a half-stored bundle never appears under its id)."""
+        if not (unpacked / MANIFEST).is_file():
+            raise RegistryError("bundle_invalid", f"no {MANIFEST} (a bundle folder holds it at its top)")
+        try:
+            manifest = verify_bundle(unpacked)
+        except BundleError as exc:
+            # Name the file inside the bundle, not this server's scratch folder.
+            raise RegistryError("bundle_invalid", str(exc).replace(f"{unpacked}{os.sep}", "")) from exc
+        bundle_id = manifest.bundle_id
+        if not BUNDLE_ID.match(bundle_id):
+            raise RegistryError("bundle_invalid", f"{MANIFEST}: bundle_id {bundle_id!r} is not a safe folder name")
+        with self._lock:
+            target = self.bundles_dir / bundle_id
+            if target.exists():
+                raise RegistryError("bundle_exists", f"bundle {bundle_id!r} is already stored (delete it first)")
+            os.rename(unpacked, target)
+            index = self._index()
+            index[bundle_id] = {"added": _now(), "manifest_sha256": manifest_sha256(target)}
+            atomic_write_json(self.data_dir / INDEX, index)
+            self._prune(keep_also={bundle_id})
+            return self.entry(bundle_id)
 
     def activate(self, bundle_id: str) -> Pointer:
         """Load (verifying every hash) and warm the bundle, then make it serve; the one it

@@ -239,3 +239,22 @@ def test_extract_archive_refusals(tmp_path):
             extract_archive(archive, dest, max_unpacked=50, max_members=4)
         assert err.value.code in {"archive_unsafe", "archive_invalid", "archive_too_large"}
     assert not (tmp_path.parent / "x").exists()
+
+
+def test_add_bundle_dir_verifies_and_copies(tmp_path):
+    """The registry on its own (what a finished job calls): a folder is verified, copied in,
+    and the source is left as it was; a changed file is refused."""
+    from service.registry import Registry
+
+    reg = Registry(tmp_path / "data", shipped_dir=SHIPPED, keep=5)
+    reg.open()
+    assert reg.engine is not None and reg.engine.bundle_id == shipped_bundle().name
+    variant(tmp_path, "from-a-job", 1.0)
+    entry = reg.add_bundle_dir(tmp_path / "from-a-job")
+    assert entry.bundle_id == "from-a-job" and (tmp_path / "from-a-job" / MANIFEST).is_file()
+    assert reg.ids()[-1] == "from-a-job"
+    variant(tmp_path, "bad-job", 1.0, tamper=True)
+    with pytest.raises(RegistryError) as err:
+        reg.add_bundle_dir(tmp_path / "bad-job")
+    assert err.value.code == "bundle_invalid" and "model.onnx" in err.value.message
+    assert "bad-job" not in reg.ids()
