@@ -112,11 +112,11 @@ class PoseService:
     async def pose(self, requests: list[PoseRequest]) -> list[PoseResponse]:
         """Answer pairs (all or none: a bad pair refuses the call before any is queued)."""
         t0 = time.perf_counter()
-        prepared = [await run_in_threadpool(self._prepare, r) for r in requests]
-        decode_ms = (time.perf_counter() - t0) * 1000.0 / len(requests)
         engine = self.registry.engine  # this request's engine, whatever is activated meanwhile
         if engine is None:
             raise ServiceError(503, "no_active_bundle", "no bundle is active; upload and activate one (POST /v1/bundles)")
+        prepared = [await run_in_threadpool(self._prepare, r) for r in requests]
+        decode_ms = (time.perf_counter() - t0) * 1000.0 / len(requests)
         try:
             results = await self.batcher.submit_many(engine.predict, [p[0] for p in prepared])
         except Overloaded as exc:
@@ -133,7 +133,7 @@ class PoseService:
                 bundle_id=out.bundle_id, layout=layout, hand=req.hand,
                 view1=_view(out.view1, sources[0]), view2=_view(out.view2, sources[1]),
                 fused=FusedPose(view1_mm=out.fused1.tolist(), view2_mm=out.fused2.tolist()),
-                disagreement_deg=disagreement if math.isfinite(disagreement) else -1.0,
+                disagreement_deg=disagreement if math.isfinite(disagreement) else None,
                 stream=req.stream,
                 timings=Timings(decode_ms=decode_ms, queue_ms=info.queue_ms, inference_ms=info.inference_ms,
                                 batch_size=info.batch_size, total_ms=(time.perf_counter() - t0) * 1000.0)))

@@ -52,7 +52,7 @@ class PoseResponse(BaseModel):
     view1: ViewPose
     view2: ViewPose
     fused: FusedPose
-    disagreement_deg: float = Field(description="rotation between the two views' joints after the bundle's R")
+    disagreement_deg: float | None = Field(description="rotation between the two views' joints after the bundle's R, degrees (null when undefined: degenerate joints)")
     stream: str | None = None
     timings: Timings
 
