@@ -258,3 +258,28 @@ def test_add_bundle_dir_verifies_and_copies(tmp_path):
         reg.add_bundle_dir(tmp_path / "bad-job")
     assert err.value.code == "bundle_invalid" and "model.onnx" in err.value.message
     assert "bad-job" not in reg.ids()
+
+
+def test_a_bundle_changed_on_disk_is_never_activated(tmp_path):
+    from handpose.bundle import BundleError
+    from service.registry import Registry
+
+    reg = Registry(tmp_path / "data", shipped_dir=SHIPPED, keep=5)
+    reg.open()
+    old = reg.engine
+    variant(tmp_path, "edited", 1.0)
+    variant(tmp_path, "damaged", 1.0)
+    for name in ("edited", "damaged"):
+        reg.add_bundle_dir(tmp_path / name)
+    stored = reg.data_dir / "bundles"
+    manifest = json.loads((stored / "edited" / MANIFEST).read_text())
+    manifest["reference_bone_mm"] += 1.0  # a valid manifest, but not the one registered
+    (stored / "edited" / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(RegistryError) as err:
+        reg.activate("edited")
+    assert err.value.code == "bundle_invalid"
+    model = stored / "damaged" / "model.onnx"
+    model.write_bytes(model.read_bytes()[:-10])
+    with pytest.raises(BundleError):
+        reg.activate("damaged")
+    assert reg.engine is old and reg.pointer().active == shipped_bundle().name and reg.pointer().previous is None
