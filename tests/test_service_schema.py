@@ -25,7 +25,7 @@ def test_schemathesis_finds_no_5xx(tmp_path):
                               "--seed", "7", "--no-shrink", "--phases", "examples,coverage,fuzzing",
                               "--request-timeout", "60", "-H", f"Authorization: Bearer {ADMIN_TOKEN}",
                               "--report-dir", str(tmp_path / "report")],
-                             capture_output=True, text=True, timeout=900)
+                             capture_output=True, text=True, timeout=900, cwd=tmp_path)  # its cache lands there
     finally:
         server.stop()
     assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
