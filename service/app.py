@@ -34,7 +34,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         max_archive_members=settings.max_archive_members, warmup_batch=settings.max_batch)
     registry.on_activate = lambda bundle_id: (metrics.set_active(bundle_id), metrics.swaps.inc())
     batcher = MicroBatcher(settings.max_batch, settings.max_wait_ms, settings.max_queue,
-                           on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set)
+                           on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set,
+                           adaptive=settings.adaptive_batching)
     streams = StreamTracker(settings.stream_margin, settings.stream_ttl_s, settings.max_streams)
 
     @contextlib.asynccontextmanager

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -47,15 +48,20 @@ class MicroBatcher(Generic[T, R]):
     """Collects items into batches of at most `max_batch`, waiting at most `max_wait_ms`
     after a batch's first item arrived; holds at most `max_queue` waiting items.
 
+    adaptive (default): a batch waits only while callers have announced items still on their
+    way (`arriving`, e.g. requests being decoded), so a lone request is never delayed by
+    max_wait_ms; under load, items queue while the previous batch runs and batch anyway.
+    Not adaptive: every batch waits up to max_wait_ms for company.
     `on_batch(size)` and `on_depth(depth)` are optional observers (metrics)."""
 
     def __init__(self, max_batch: int = 16, max_wait_ms: float = 4.0, max_queue: int = 64,
                  on_batch: Callable[[int], None] | None = None,
-                 on_depth: Callable[[int], None] | None = None):
+                 on_depth: Callable[[int], None] | None = None, adaptive: bool = True):
         if max_batch < 1 or max_queue < 1 or max_wait_ms < 0:
             raise ValueError("max_batch and max_queue must be >= 1, max_wait_ms >= 0")
         self.max_batch, self.max_wait_s, self.max_queue = max_batch, max_wait_ms / 1000.0, max_queue
         self._on_batch, self._on_depth = on_batch, on_depth
+        self.adaptive, self._arriving = adaptive, 0
         self._queue: collections.deque[_Item] = collections.deque()
         self._wakeup: asyncio.Event | None = None
         self._task: asyncio.Task | None = None
@@ -66,6 +72,18 @@ class MicroBatcher(Generic[T, R]):
     def depth(self) -> int:
         """Items waiting (not yet in a running batch)."""
         return len(self._queue)
+
+    @contextlib.contextmanager
+    def arriving(self, n: int = 1):
+        """Announce n items on their way for the duration of the block; submit them right
+        after it (on the event loop: no await between the block's end and the submit)."""
+        self._arriving += n
+        try:
+            yield
+        finally:
+            self._arriving -= n
+            if self._wakeup is not None:
+                self._wakeup.set()  # a batch waiting for these should look again
 
     async def start(self) -> None:
         self._wakeup = asyncio.Event()
@@ -134,6 +152,8 @@ class MicroBatcher(Generic[T, R]):
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0 or (self._queue and self._queue[0].predict != batch[0].predict):
                     break
+                if self.adaptive and self._arriving == 0 and not self._queue:
+                    break  # nobody is on the way: do not make this batch wait
                 self._wakeup.clear()
                 try:
                     await asyncio.wait_for(self._wakeup.wait(), remaining)

@@ -32,6 +32,7 @@ class Settings(BaseSettings):
     # Micro-batching (service/batching.py).
     max_batch: int = Field(16, ge=1, description="most pairs in one engine call")
     max_wait_ms: float = Field(4.0, ge=0.0, description="longest a pair waits for others to join its batch")
+    adaptive_batching: bool = Field(True, description="wait only while other requests are being decoded (a lone request is never delayed)")
     max_queue: int = Field(64, ge=1, description="pairs waiting beyond this are refused with 503 and Retry-After")
     retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503 answer")
 

@@ -115,7 +115,8 @@ class PoseService:
         engine = self.registry.engine  # this request's engine, whatever is activated meanwhile
         if engine is None:
             raise ServiceError(503, "no_active_bundle", "no bundle is active; upload and activate one (POST /v1/bundles)")
-        prepared = [await run_in_threadpool(self._prepare, r) for r in requests]
+        with self.batcher.arriving(len(requests)):  # a batch forming now waits for these
+            prepared = [await run_in_threadpool(self._prepare, r) for r in requests]
         decode_ms = (time.perf_counter() - t0) * 1000.0 / len(requests)
         try:
             results = await self.batcher.submit_many(engine.predict, [p[0] for p in prepared])

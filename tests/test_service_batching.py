@@ -144,3 +144,52 @@ def test_stop_finishes_queued_items():
         return [r for r, _ in await asyncio.gather(*pending)]
 
     assert run(main()) == [0, 2, 4, 6, 8]
+
+
+def test_adaptive_lone_item_does_not_wait_for_company():
+    async def main():
+        b = MicroBatcher(max_batch=8, max_wait_ms=10_000, max_queue=8)
+        await b.start()
+        out = await b.submit(Doubler(), 21)
+        await b.stop()
+        return out
+
+    result, info = run(main())
+    assert result == 42 and info.batch_size == 1
+    assert info.queue_ms < 5_000  # far below max_wait: nobody was announced, so no waiting
+
+
+def test_adaptive_batch_waits_for_announced_items():
+    async def main():
+        b = MicroBatcher(max_batch=2, max_wait_ms=10_000, max_queue=8)
+        await b.start()
+        f = Doubler()
+
+        async def late():
+            with b.arriving(1):
+                await asyncio.sleep(0.05)  # e.g. still decoding
+            return await b.submit(f, 2)
+
+        res = await asyncio.gather(b.submit(f, 1), late())
+        await b.stop()
+        return f, res
+
+    f, res = run(main())
+    assert f.batches == [[1, 2]] and [info.batch_size for _, info in res] == [2, 2]
+
+
+def test_not_adaptive_waits_up_to_max_wait():
+    async def main():
+        b = MicroBatcher(max_batch=2, max_wait_ms=10_000, max_queue=8, adaptive=False)
+        await b.start()
+        f = Doubler()
+
+        async def late():
+            await asyncio.sleep(0.05)  # unannounced: only a non-adaptive batcher waits for it
+            return await b.submit(f, 2)
+
+        await asyncio.gather(b.submit(f, 1), late())
+        await b.stop()
+        return f
+
+    assert run(main()).batches == [[1, 2]]
