@@ -51,8 +51,9 @@ class Server:
         return self.proc.returncode
 
 
-def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, **settings) -> Server:
-    """Start the service and wait until /readyz answers 200 (or fail with its log)."""
+def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, ready: bool = True, **settings) -> Server:
+    """Start the service and wait until /readyz answers 200 (or fail with its log); with
+    ready=False only until it listens."""
     data_dir.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if not k.startswith("S2DHAND_")}
     env.update({"PYTHONPATH": str(ROOT), "S2DHAND_HOST": "127.0.0.1", "S2DHAND_PORT": "0",
@@ -75,6 +76,8 @@ def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, **settings) ->
         proc.kill()
         raise RuntimeError(f"service did not start:\n{log.read_text()}")
     server = Server(proc, url, data_dir, log, token)
+    if not ready:
+        return server
     with server.client() as c:
         ready = c.get("/readyz")
         if ready.status_code != 200:
@@ -97,8 +100,9 @@ def stb_request() -> tuple[dict, dict]:
 def service_server(tmp_path_factory) -> Server:
     """One service for the session, with an admin token; a queue of 24 pairs and batches of up
     to 32 pairs per call, so a 25-pair batch meets a full queue whatever the timing; limits
-    small enough for a test to pass them cheaply (the STB PNGs are 0.8 MB, 640x480)."""
-    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32,
+    small enough for a test to pass them cheaply (the STB PNGs are 0.8 MB, 640x480); engine
+    calls of at most 4 pairs (the warm-up runs the largest batch: cheaper start-ups)."""
+    server = start_server(tmp_path_factory.mktemp("service") / "data", max_queue=24, max_batch_pairs=32, max_batch=4,
                           max_image_bytes=LIMITS["image_bytes"], max_image_pixels=LIMITS["image_pixels"],
                           max_request_bytes=LIMITS["request_bytes"])
     yield server

@@ -48,6 +48,29 @@ def test_concurrent_items_share_one_call_off_the_loop():
     assert f.threads and threading.main_thread().name not in f.threads
 
 
+class Model:
+    def __init__(self, factor: int):
+        self.factor = factor
+
+    def predict(self, items: list[int]) -> list[int]:
+        return [self.factor * i for i in items]
+
+
+def test_bound_methods_of_one_object_share_a_batch():
+    """`engine.predict` is a new bound-method object at every access: same engine, same batch."""
+    async def main():
+        b = MicroBatcher(max_batch=16, max_wait_ms=50, max_queue=64)
+        await b.start()
+        one, two = Model(2), Model(3)
+        res = await asyncio.gather(*(b.submit(one.predict if i < 4 else two.predict, i) for i in range(8)))
+        await b.stop()
+        return res
+
+    res = run(main())
+    assert [r for r, _ in res] == [0, 2, 4, 6, 12, 15, 18, 21]
+    assert [info.batch_size for _, info in res] == [4] * 8
+
+
 def test_max_batch_splits():
     async def main():
         b = MicroBatcher(max_batch=3, max_wait_ms=20, max_queue=64)
@@ -121,3 +144,52 @@ def test_stop_finishes_queued_items():
         return [r for r, _ in await asyncio.gather(*pending)]
 
     assert run(main()) == [0, 2, 4, 6, 8]
+
+
+def test_adaptive_lone_item_does_not_wait_for_company():
+    async def main():
+        b = MicroBatcher(max_batch=8, max_wait_ms=10_000, max_queue=8)
+        await b.start()
+        out = await b.submit(Doubler(), 21)
+        await b.stop()
+        return out
+
+    result, info = run(main())
+    assert result == 42 and info.batch_size == 1
+    assert info.queue_ms < 5_000  # far below max_wait: nobody was announced, so no waiting
+
+
+def test_adaptive_batch_waits_for_announced_items():
+    async def main():
+        b = MicroBatcher(max_batch=2, max_wait_ms=10_000, max_queue=8)
+        await b.start()
+        f = Doubler()
+
+        async def late():
+            with b.arriving(1):
+                await asyncio.sleep(0.05)  # e.g. still decoding
+            return await b.submit(f, 2)
+
+        res = await asyncio.gather(b.submit(f, 1), late())
+        await b.stop()
+        return f, res
+
+    f, res = run(main())
+    assert f.batches == [[1, 2]] and [info.batch_size for _, info in res] == [2, 2]
+
+
+def test_not_adaptive_waits_up_to_max_wait():
+    async def main():
+        b = MicroBatcher(max_batch=2, max_wait_ms=10_000, max_queue=8, adaptive=False)
+        await b.start()
+        f = Doubler()
+
+        async def late():
+            await asyncio.sleep(0.05)  # unannounced: only a non-adaptive batcher waits for it
+            return await b.submit(f, 2)
+
+        await asyncio.gather(b.submit(f, 1), late())
+        await b.stop()
+        return f
+
+    assert run(main()).batches == [[1, 2]]

@@ -66,7 +66,7 @@ def variant(tmp: Path, bundle_id: str, bone_factor: float = 2.0, tamper: bool = 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     size = bundle_bytes()
-    server = start_server(tmp_path_factory.mktemp("registry") / "data", keep_bundles=3,
+    server = start_server(tmp_path_factory.mktemp("registry") / "data", keep_bundles=3, max_batch=4,
                           max_unpacked_bytes=size + (1 << 20), max_bundle_bytes=size + (8 << 20))
     yield server, tmp_path_factory.mktemp("variants")
     server.stop()
@@ -201,13 +201,30 @@ def test_restart_serves_what_the_pointer_says(store):
     with server.client() as c:
         assert c.post("/v1/bundles/keep-3/activate", headers=server.admin()).status_code == 200
     assert server.stop() in (0, -15)  # uvicorn re-raises the SIGTERM it handled
-    again = start_server(server.data_dir)
+    again = start_server(server.data_dir, max_batch=4)
     try:
         with again.client() as c:
             assert c.get("/readyz").json()["bundle_id"] == "keep-3"
             assert c.get("/v1/bundles").json()["previous"] == shipped_bundle().name
     finally:
         again.stop()
+
+
+def test_store_without_bundles_is_unready_until_one_is_uploaded(tmp_path):
+    empty = tmp_path / "no-shipped-bundles"
+    empty.mkdir()
+    server = start_server(tmp_path / "data", ready=False, shipped_bundles_dir=empty, max_batch=4)
+    try:
+        with server.client() as c:
+            assert c.get("/healthz").status_code == 200
+            assert_error(c.get("/readyz"), 503, "no_active_bundle")
+            files, data = stb_request()
+            assert_error(c.post("/v1/pose", files=files, data=data), 503, "no_active_bundle")
+            assert upload(c, variant(tmp_path, "first", 1.0), activate="true").status_code == 201
+            assert c.get("/readyz").json()["bundle_id"] == "first"
+            assert pose(c)["bundle_id"] == "first"
+    finally:
+        server.stop()
 
 
 def test_extract_archive_refusals(tmp_path):
@@ -222,3 +239,47 @@ def test_extract_archive_refusals(tmp_path):
             extract_archive(archive, dest, max_unpacked=50, max_members=4)
         assert err.value.code in {"archive_unsafe", "archive_invalid", "archive_too_large"}
     assert not (tmp_path.parent / "x").exists()
+
+
+def test_add_bundle_dir_verifies_and_copies(tmp_path):
+    """The registry on its own (what a finished job calls): a folder is verified, copied in,
+    and the source is left as it was; a changed file is refused."""
+    from service.registry import Registry
+
+    reg = Registry(tmp_path / "data", shipped_dir=SHIPPED, keep=5)
+    reg.open()
+    assert reg.engine is not None and reg.engine.bundle_id == shipped_bundle().name
+    variant(tmp_path, "from-a-job", 1.0)
+    entry = reg.add_bundle_dir(tmp_path / "from-a-job")
+    assert entry.bundle_id == "from-a-job" and (tmp_path / "from-a-job" / MANIFEST).is_file()
+    assert reg.ids()[-1] == "from-a-job"
+    variant(tmp_path, "bad-job", 1.0, tamper=True)
+    with pytest.raises(RegistryError) as err:
+        reg.add_bundle_dir(tmp_path / "bad-job")
+    assert err.value.code == "bundle_invalid" and "model.onnx" in err.value.message
+    assert "bad-job" not in reg.ids()
+
+
+def test_a_bundle_changed_on_disk_is_never_activated(tmp_path):
+    from handpose.bundle import BundleError
+    from service.registry import Registry
+
+    reg = Registry(tmp_path / "data", shipped_dir=SHIPPED, keep=5)
+    reg.open()
+    old = reg.engine
+    variant(tmp_path, "edited", 1.0)
+    variant(tmp_path, "damaged", 1.0)
+    for name in ("edited", "damaged"):
+        reg.add_bundle_dir(tmp_path / name)
+    stored = reg.data_dir / "bundles"
+    manifest = json.loads((stored / "edited" / MANIFEST).read_text())
+    manifest["reference_bone_mm"] += 1.0  # a valid manifest, but not the one registered
+    (stored / "edited" / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(RegistryError) as err:
+        reg.activate("edited")
+    assert err.value.code == "bundle_invalid"
+    model = stored / "damaged" / "model.onnx"
+    model.write_bytes(model.read_bytes()[:-10])
+    with pytest.raises(BundleError):
+        reg.activate("damaged")
+    assert reg.engine is old and reg.pointer().active == shipped_bundle().name and reg.pointer().previous is None
