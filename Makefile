@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench bundle clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,14 +15,21 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The service on the shipped bundle (a fresh data dir is seeded with it); uvicorn serves until Ctrl-C.
 run: $(STAMP)
-	$(PY) -m adapter demo
+	@echo "S2DHand service: http://$${S2DHAND_HOST:-127.0.0.1}:$${S2DHAND_PORT:-8000} (API docs at /docs)"
+	S2DHAND_DATA_DIR=$${S2DHAND_DATA_DIR:-data/service} $(PY) -m service
 
 test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m bench.bench_detnet
+
+# The shipped bundle: the pre-trained light DetNet on the STB pair (rectified, R = identity).
+bundle: $(STAMP)
+	$(PY) -m adapter export --checkpoint models/pretrained/detnet_light.pt --layout stb \
+		--rotation identity --intrinsics stb --out models/bundles --force --default
 
 clean:
 	rm -rf $(VENV) .pytest_cache
