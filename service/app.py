@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from service.adaptation import Adaptations, JobSettings
-from service.api import adaptations, bundles, health, layout, pose
+from service.api import adaptations, bundles, health, layout, pose, viewer
 from service.batching import MicroBatcher
 from service.config import Settings
 from service.engine import EngineOptions
@@ -68,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(bundles.router)
     app.include_router(adaptations.router)
     app.include_router(layout.router)
+    app.include_router(viewer.router)
 
     def limit_for(method: str, path: str) -> int:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":
