@@ -98,8 +98,7 @@ function draw3d() {
   }
   // Far points first, so the near ones are drawn over them.
   screen.map((p, j) => [p, j]).sort((a, b) => b[0][2] - a[0][2]).forEach(([[x, y], j]) => {
-    ctx.fillStyle = jointColor(j === 0 ? -1 : j) || "#ffffff";
-    if (j === 0) ctx.fillStyle = "#ffffff";
+    ctx.fillStyle = j === 0 ? "#ffffff" : jointColor(j);
     ctx.beginPath(); ctx.arc(x, y, 5, 0, 2 * Math.PI); ctx.fill();
   });
   viewer.drawn.view3d = screen.map(([x, y]) => [x, y]);
@@ -139,8 +138,8 @@ async function loadStb() {
     if (!r.ok) throw new Error(`${n}: ${r.status}`);
     return r.blob();
   }));
-  $("box1").value = boxes["BB_left_0.png"].map((v) => v.toFixed(1)).join(",");
-  $("box2").value = boxes["BB_right_0.png"].map((v) => v.toFixed(1)).join(",");
+  $("box1").value = boxes["BB_left_0.png"].join(",");
+  $("box2").value = boxes["BB_right_0.png"].join(",");
   $("hand").value = boxes.hand || "right";
   await setImage(0, a); await setImage(1, b);
   viewer.setStatus("ready", "STB pair loaded");
