@@ -44,6 +44,10 @@ def client(server):
         yield c
 
 
+def _flat(rows: list[list[float]]) -> list[float]:
+    return [v for row in rows for v in row]
+
+
 def _free_port_url() -> str:
     import socket
 
@@ -100,7 +104,7 @@ def test_pose_many_answers_in_order(client):
     one = client.pose(LEFT, RIGHT, box1=BOX1, box2=BOX2, hand="left")
     batch = client.pose_many([Pair(LEFT, RIGHT, BOX1, BOX2, "left"), Pair(RIGHT, LEFT, hand="right")])
     assert isinstance(batch, M.PoseBatch) and len(batch.results) == 2
-    assert batch.results[0].fused.view1_mm == pytest.approx(one.fused.view1_mm, abs=1e-3)
+    assert _flat(batch.results[0].fused.view1_mm) == pytest.approx(_flat(one.fused.view1_mm), abs=1e-3)
     assert batch.results[1].hand == "right" and batch.results[1].view1.box_source == "full_image"
 
 
@@ -156,7 +160,7 @@ def test_async_client_same_answers(server, tmp_path):
     with Client(server.url, ADMIN_TOKEN, timeout=120) as c:
         assert health == c.health() and info == c.bundle(listing.active) and isinstance(jobs, M.JobList)
         assert r.fused == c.pose(LEFT, RIGHT, box1=BOX1, box2=BOX2, hand="left").fused
-    assert batch.results[0].fused.view1_mm == pytest.approx(r.fused.view1_mm, abs=1e-3) and data[:2] == b"\x1f\x8b"
+    assert _flat(batch.results[0].fused.view1_mm) == pytest.approx(_flat(r.fused.view1_mm), abs=1e-3) and data[:2] == b"\x1f\x8b"
 
 
 # --------------------------------------------------------------------------- errors
@@ -204,8 +208,6 @@ def test_error_codes_of_the_live_service_map_to_their_exceptions(client, server,
     _expect(E.TooManyPairs, client.pose_many, [Pair(png, png)] * 4)
     _expect(E.BundleNotFound, client.bundle, "no-such-bundle")
     _expect(E.BundleActive, client.delete_bundle, client.bundles().active)
-    _expect(E.NoPreviousBundle if client.bundles().previous is None else E.BundleNotFound,
-            client.rollback if client.bundles().previous is None else client.bundle, *([] if client.bundles().previous is None else ["x"]))
     _expect(E.ArchiveInvalid, client.upload_bundle, b"not a tar.gz")
     _expect(E.JobNotFound, client.job, "no-such-job")
     _expect(E.JobNotFound, client.cancel, "no-such-job")
@@ -235,11 +237,28 @@ def test_error_codes_of_the_live_service_map_to_their_exceptions(client, server,
         assert type(exc) is cls and exc.status == r.status_code, (r.status_code, r.text)
 
 
-def test_admin_disabled_and_no_active_bundle(tmp_path):
-    s = start_server(tmp_path / "data", token=None, max_batch=1)
+def test_an_empty_store_and_a_service_without_token(tmp_path):
+    empty = tmp_path / "no-shipped-bundles"
+    empty.mkdir()
+    s = start_server(tmp_path / "data", ready=False, shipped_bundles_dir=empty, max_batch=1)
+    try:
+        with Client(s.url, ADMIN_TOKEN, timeout=60) as c:
+            assert _expect(E.NoActiveBundle, c.ready).status == 503
+            assert _expect(E.NoActiveBundle, c.pose, LEFT, RIGHT).retry_after_s is None  # no hint: not retried
+            _expect(E.NoPreviousBundle, c.rollback)
+            assert c.bundles() == M.BundleList(active=None, previous=None, bundles=[])
+        r = _cli("status", url=s.url)
+        assert r.returncode == 0 and "not ready" in r.stdout, r.stderr
+        r = _cli("pose", str(LEFT), str(RIGHT), url=s.url)
+        assert r.returncode == 5 and "unavailable" in r.stderr
+    finally:
+        s.stop()
+    s = start_server(tmp_path / "data2", token=None, ready=False, shipped_bundles_dir=empty, max_batch=1)
     try:
         with Client(s.url, token="anything", timeout=60) as c:
             assert _expect(E.AdminDisabled, c.rollback).status == 403
+        r = _cli("bundles", "--rollback", url=s.url, token="anything")
+        assert r.returncode == 4 and "without S2DHAND_ADMIN_TOKEN" in r.stderr
     finally:
         s.stop()
 
