@@ -352,3 +352,55 @@ def test_cli_messages_and_exit_codes(server, tmp_path):
     assert r.returncode == 0 and r.stdout.startswith("* ")
     r = _cli("layout", "--json", url=server.url)
     assert r.returncode == 0 and set(json.loads(r.stdout)) == {"name", "intrinsics", "alarm"}
+
+
+# --------------------------------------------------------------------------- adapt --wait
+@pytest.fixture(scope="module")
+def rig_pairs(tmp_path_factory) -> Path:
+    from jobs_helpers import render_pairs
+
+    return render_pairs(tmp_path_factory.mktemp("rig2"), frames=6)[0]
+
+
+def _adapt_cli(server, pairs: Path, layout: str) -> subprocess.Popen:
+    from jobs_helpers import TINY
+
+    cmd = [sys.executable, "-m", "clients", "--url", server.url, "--token", ADMIN_TOKEN, "adapt", "--layout", layout,
+           "--pairs", str(pairs), "--settings", json.dumps(TINY), "--wait", "--poll", "0.2", "--json"]
+    return subprocess.Popen(cmd, cwd=ROOT, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_cli_adapt_wait_follows_the_job_until_it_is_cancelled(server, client, rig_pairs):
+    proc = _adapt_cli(server, rig_pairs, "rig2-cancel")
+    try:
+        end = time.monotonic() + 120
+        jobs = []
+        while time.monotonic() < end and not jobs:
+            jobs = [j for j in client.jobs(layout="rig2-cancel").jobs]
+            time.sleep(0.2)
+        assert jobs, "the CLI submitted no job"
+        assert client.job(jobs[0].id).layout == "rig2-cancel"
+        cancelled = client.cancel(jobs[0].id)
+        assert cancelled.cancel_requested or cancelled.state == "cancelled"
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 6, err  # finished, but not done
+    job = json.loads(out)
+    assert job["id"] == jobs[0].id and job["state"] == "cancelled"
+    assert "[" in err and "cancelled" in err  # the progress bar line, to its last state
+    assert isinstance(client.job_logs(job["id"]), str)
+
+
+@pytest.mark.slow
+def test_cli_adapt_wait_to_a_new_active_bundle(server, client, rig_pairs):
+    before = client.bundles().active
+    proc = _adapt_cli(server, rig_pairs, "rig2")
+    out, err = proc.communicate(timeout=1800)
+    job = json.loads(out)
+    assert proc.returncode == (0 if job["state"] == "done" else 6), err
+    assert job["progress"]["step"] == job["progress"]["total"] and "#" in err
+    if job["state"] == "done":  # the check accepted the tiny run's bundle: it is serving now
+        assert job["activated"] and client.bundles().active == job["bundle"] != before
+        client.rollback()
