@@ -176,7 +176,10 @@ def cmd_stream(c: Client, a, out: TextIO) -> int:
             jpgs = [cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
                     for f in frames]
             t0 = time.monotonic()
-            r = c.pose(jpgs[0], jpgs[1], box1=a.box1, box2=a.box2, hand=a.hand, stream=stream_id)
+            # The boxes given go with the first pair; later pairs take the stream's (the last answer's joints).
+            first = n == 0
+            r = c.pose(jpgs[0], jpgs[1], box1=a.box1 if first else None, box2=a.box2 if first else None,
+                       hand=a.hand, stream=stream_id)
             lat.append((time.monotonic() - t0) * 1000)
             n += 1
             fps = n / max(time.monotonic() - start, 1e-9)
@@ -184,7 +187,8 @@ def cmd_stream(c: Client, a, out: TextIO) -> int:
                              f"disagreement {'-' if r.disagreement_deg is None else f'{r.disagreement_deg:5.1f}'} deg ")
             sys.stderr.flush()
             if a.json:
-                out.write(json.dumps({"frame": n, "fused_view1_mm": r.fused.view1_mm, "latency_ms": lat[-1]}) + "\n")
+                out.write(json.dumps({"frame": n, "fused_view1_mm": r.fused.view1_mm, "latency_ms": lat[-1],
+                                      "box_source": r.view1.box_source}) + "\n")
     finally:
         for cap in caps:
             cap.release()

@@ -404,3 +404,26 @@ def test_cli_adapt_wait_to_a_new_active_bundle(server, client, rig_pairs):
     if job["state"] == "done":  # the check accepted the tiny run's bundle: it is serving now
         assert job["activated"] and client.bundles().active == job["bundle"] != before
         client.rollback()
+
+
+def test_cli_stream_two_videos(server, tmp_path):
+    import cv2
+
+    videos = []
+    for name in ("BB_left_0.png", "BB_right_0.png"):
+        frame = cv2.imread(str(STB / name))
+        path = tmp_path / f"{name}.avi"
+        out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (frame.shape[1], frame.shape[0]))
+        for _ in range(3):
+            out.write(frame)
+        out.release()
+        videos.append(path)
+    r = _cli("stream", "--video1", str(videos[0]), "--video2", str(videos[1]), "--box1", ",".join(map(str, BOX1)),
+             "--box2", ",".join(map(str, BOX2)), "--hand", "left", "--json", url=server.url)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    assert [x["frame"] for x in lines] == [1, 2, 3] and all(len(x["fused_view1_mm"]) == 21 for x in lines)
+    assert [x["box_source"] for x in lines] == ["request", "stream", "stream"]
+    assert "fps" in r.stderr and "latency" in r.stderr and "3 pairs" in r.stdout
+    r = _cli("stream", "--video1", str(tmp_path / "none.avi"), "--video2", str(videos[1]), url=server.url)
+    assert r.returncode == 2 and "none.avi" in r.stderr
