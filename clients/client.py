@@ -236,6 +236,12 @@ class _Base(_Api):
         self.timeout = httpx.Timeout(timeout, connect=connect_timeout)
         self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
 
+    def _unreachable(self, exc: httpx.TransportError) -> Unreachable:
+        if isinstance(exc, httpx.TimeoutException):
+            return Unreachable(self.base_url, f"no answer within the timeout ({type(exc).__name__}; "
+                                              f"read {self.timeout.read:g} s, connect {self.timeout.connect:g} s)")
+        return Unreachable(self.base_url, f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
+
     def _request_args(self, call: _Call) -> dict[str, Any]:
         kwargs = dict(call.kwargs)
         if call.admin and self.token:
@@ -271,7 +277,7 @@ class Client(_Base):
             try:
                 r = self._http.request(call.method, call.path, **kwargs)
             except httpx.TransportError as exc:
-                raise Unreachable(self.base_url, f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from None
+                raise self._unreachable(exc) from None
             wait = self._outcome(r, attempt)
             if wait is None:
                 return self._finish(call, r)
@@ -315,7 +321,7 @@ class AsyncClient(_Base):
             try:
                 r = await self._http.request(call.method, call.path, **kwargs)
             except httpx.TransportError as exc:
-                raise Unreachable(self.base_url, f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from None
+                raise self._unreachable(exc) from None
             wait = self._outcome(r, attempt)
             if wait is None:
                 return self._finish(call, r)

@@ -317,6 +317,14 @@ def test_unreachable_service():
     url = _free_port_url()
     with Client(url, timeout=5, connect_timeout=2) as c, pytest.raises(E.Unreachable, match="not reachable"):
         c.health()
+    import socket
+
+    with socket.socket() as silent:  # listens, never answers: the read timeout ends the call
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        with Client(f"http://127.0.0.1:{silent.getsockname()[1]}", timeout=0.5, retries=0) as c:
+            with pytest.raises(E.Unreachable, match="no answer within the timeout"):
+                c.health()
     r = _cli("status", url=url, timeout=60)
     assert r.returncode == 3 and "not reachable" in r.stderr and "python -m service" in r.stderr
 
