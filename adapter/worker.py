@@ -121,8 +121,11 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
         raise JobFailed("no_checkpoint", f"bundle {base.bundle_id} carries no source checkpoint to adapt from")
     base_ckpt = base_dir / base.checkpoint
     store.log(job.id, f"loading pairs from {pairs_dir}")
-    pairs = load_pairs(str(pairs_dir), "adapt", ("view1", "view2"))
-    names = FolderPairDataset(pairs_dir).names
+    # The service counted the usable pairs already (min_pairs); skipped files are not a reason to stop.
+    pairs = load_pairs(str(pairs_dir), "adapt", ("view1", "view2"), max_skipped=1.0)
+    names = FolderPairDataset(pairs_dir, max_skipped=1.0).names
+    if pairs.skipped:
+        store.log(job.id, f"{len(pairs.skipped)} unusable pair(s) skipped", first=pairs.skipped[0])
     min_pairs = int(spec.get("min_pairs", MIN_PAIRS))
     if len(pairs) < min_pairs:
         raise JobFailed("too_few_pairs", f"{len(pairs)} usable pairs in {pairs_dir}, at least {min_pairs} needed")
@@ -136,6 +139,10 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
         settings["beta"] = float("inf")
     settings.setdefault("bf16", native_bf16())
     settings.setdefault("n_init", len(train))
+    from dataclasses import fields
+
+    if "save_every" in {f.name for f in fields(AdaptConfig)}:  # mid-epoch checkpoints, where adapt has them
+        settings.setdefault("save_every", 1)  # a kill -9 then loses at most one step
     cfg = AdaptConfig(checkpoint=str(base_ckpt), data=str(pairs_dir), split="adapt", cams=("view1", "view2"),
                       out=str(work / "adapt"), **settings)
     adapted = work / "adapt" / "adapted.pt"
