@@ -435,3 +435,17 @@ def test_cli_stream_two_videos(server, tmp_path):
     assert "fps" in r.stderr and "latency" in r.stderr and "3 pairs" in r.stdout
     r = _cli("stream", "--video1", str(tmp_path / "none.avi"), "--video2", str(videos[1]), url=server.url)
     assert r.returncode == 2 and "none.avi" in r.stderr
+
+
+def test_the_viewer_routes_serve_the_page_and_nothing_else(server):
+    with httpx.Client(base_url=server.url, timeout=30) as h:
+        page = h.get("/")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert '<script src="/static/viewer.js">' in page.text
+        assert h.get("/static/viewer.js").headers["content-type"].startswith("text/javascript")
+        assert h.get("/static/stb/boxes.json").json()["hand"] == "left"
+        assert h.get("/static/stb/BB_left_0.png").content == LEFT.read_bytes()
+        for path in ("/static/index.html", "/static/stb/camera_params.json", "/static/..%2Fapp.py", "/static/stb/..%2F..%2FREADME.md"):
+            r = h.get(path)
+            assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", path
+        assert "/" not in h.get("/openapi.json").json()["paths"]  # a page, not the API

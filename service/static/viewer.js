@@ -132,7 +132,9 @@ async function pose() {
 
 async function loadStb() {
   viewer.setStatus("busy", "loading the STB pair…");
-  const boxes = await (await fetch("/static/stb/boxes.json")).json();
+  const b = await fetch("/static/stb/boxes.json");
+  if (!b.ok) throw new Error("the STB example pair is not in this install (assets/stb); pick two images");
+  const boxes = await b.json();
   const [a, b] = await Promise.all(["BB_left_0.png", "BB_right_0.png"].map(async (n) => {
     const r = await fetch(`/static/stb/${n}`);
     if (!r.ok) throw new Error(`${n}: ${r.status}`);
@@ -195,7 +197,7 @@ function wire() {
     catch (e) { viewer.setStatus("error", `${f.name}: not an image this browser can decode`); }
   }));
   $("run").addEventListener("click", () => pose().catch((e) => viewer.setStatus("error", String(e))));
-  $("stb").addEventListener("click", () => loadStb().then(pose).catch((e) => viewer.setStatus("error", String(e))));
+  $("stb").addEventListener("click", () => loadStb().then(pose).catch((e) => viewer.setStatus("error", e.message || String(e))));
   $("token").addEventListener("change", refreshJobs);
   const c3 = $("view3d");
   let drag = null;
@@ -213,4 +215,4 @@ function wire() {
 wire();
 refreshBundle(); refreshLayout(); refreshJobs();
 setInterval(() => { refreshBundle(); refreshLayout(); refreshJobs(); }, 3000);
-loadStb().then(pose).catch((e) => viewer.setStatus("error", `the STB example: ${e}`));
+loadStb().then(pose).catch((e) => viewer.setStatus("error", e.message || String(e)));
