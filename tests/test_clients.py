@@ -449,3 +449,9 @@ def test_the_viewer_routes_serve_the_page_and_nothing_else(server):
             r = h.get(path)
             assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", path
         assert "/" not in h.get("/openapi.json").json()["paths"]  # a page, not the API
+
+
+@pytest.mark.skipif(__import__("shutil").which("node") is None, reason="needs node for a syntax check of viewer.js")
+def test_viewer_js_parses():
+    r = subprocess.run(["node", "--check", str(ROOT / "service" / "static" / "viewer.js")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -37,6 +37,7 @@ def browser():
                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage",
                 "--window-size=1400,900", f"--user-data-dir={profile}"):
         opts.add_argument(arg)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
     driver.set_page_load_timeout(60)
     yield driver
@@ -124,3 +125,5 @@ def test_viewer_poses_the_stb_pair_and_an_uploaded_pair(browser, service_server)
     assert d.execute_script("return viewer.result.view1.box_source") == "full_image"
     for key in ("view1", "view2"):
         _check_points(d, key)
+    errors = [e for e in d.get_log("browser") if e["level"] == "SEVERE" and "favicon.ico" not in e["message"]]
+    assert not errors, errors  # no script error, no failed request

@@ -132,9 +132,9 @@ async function pose() {
 
 async function loadStb() {
   viewer.setStatus("busy", "loading the STB pair…");
-  const b = await fetch("/static/stb/boxes.json");
-  if (!b.ok) throw new Error("the STB example pair is not in this install (assets/stb); pick two images");
-  const boxes = await b.json();
+  const answer = await fetch("/static/stb/boxes.json");
+  if (!answer.ok) throw new Error("the STB example pair is not in this install (assets/stb); pick two images");
+  const boxes = await answer.json();
   const [a, b] = await Promise.all(["BB_left_0.png", "BB_right_0.png"].map(async (n) => {
     const r = await fetch(`/static/stb/${n}`);
     if (!r.ok) throw new Error(`${n}: ${r.status}`);
