@@ -1,6 +1,6 @@
 """Relative rotation on real cameras: every estimate of handpose.rotation vs the calibration.
 
-    .venv/bin/python bench/bench_rotation.py [PATH.npz]
+    .venv/bin/python -m bench.bench_rotation [PATH.npz]
 
 PATH defaults to data/multiview_real/mediapipe_4cams.npz under $S2DHAND_SHARED, else under
 ../shared beside the repo root
@@ -20,27 +20,16 @@ Prints a table and writes bench/results/rotation_real.json.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(ROOT))
-
-from bench.common import machine, print_table, write_json  # noqa: E402
-from handpose.geometry import rotation_angle  # noqa: E402
-from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
-from handpose.rotation.averaging import average_rotations  # noqa: E402
-
-def shared_dir() -> Path:
-    """../shared beside the repository, or $S2DHAND_SHARED (what adapter.paths.shared_dir reads)."""
-    env = os.environ.get("S2DHAND_SHARED")
-    return Path(env) if env else ROOT.parent / "shared"
-
+from adapter.paths import shared_dir
+from bench.common import machine, print_table, write_json
+from handpose.geometry import rotation_angle
+from handpose.rotation import estimate_rotation, uncertainty
+from handpose.rotation.averaging import average_rotations
 
 DEFAULT = shared_dir() / "data" / "multiview_real" / "mediapipe_4cams.npz"
 ESTIMATES = ("3d_chordal", "3d_robust", "3d_kabsch_all", "2d_epipolar", "combined", "combined_sync")
