@@ -2,6 +2,7 @@ import os
 import signal
 
 import numpy as np
+import pytest
 import torch
 
 from adapter.checkpoint import load_checkpoint
@@ -26,6 +27,7 @@ def _cfg(tmp_path, **kw) -> PretrainConfig:
     return PretrainConfig(**base)
 
 
+@pytest.mark.slow  # 16-24 DetNet training steps: 7-10 min each on the 2 shared cores
 def test_a_few_steps_lower_the_loss(tmp_path):
     summary = pretrain(_cfg(tmp_path, epochs=4, augment=False), crops=dot_crops())
     losses = [h["loss"] for h in summary["history"]]
@@ -36,6 +38,7 @@ def test_a_few_steps_lower_the_loss(tmp_path):
     assert payload["pretrain_config"]["epochs"] == 4
 
 
+@pytest.mark.slow  # 16-24 DetNet training steps: 7-10 min each on the 2 shared cores
 def test_resume_continues_bit_for_bit(tmp_path):
     crops = dot_crops()
     full = pretrain(_cfg(tmp_path / "a"), crops=crops)
@@ -50,6 +53,7 @@ def test_resume_continues_bit_for_bit(tmp_path):
     assert [h["loss"] for h in full["history"]] == [h["loss"] for h in resumed["history"]]
 
 
+@pytest.mark.slow  # 16-24 DetNet training steps: 7-10 min each on the 2 shared cores
 def test_init_starts_from_a_checkpoint_and_records_it(tmp_path):
     crops = dot_crops()
     first = pretrain(_cfg(tmp_path / "a", epochs=4, augment=False), crops=crops)
