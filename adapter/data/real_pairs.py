@@ -62,29 +62,35 @@ class Capture:
     cams (C,) serials; K (C, 3, 3) intrinsics; size_wh (width, height) px; det_mask (C, F)
     MediaPipe found and kept the hand; uv (C, F, 21, 2) MediaPipe's 2D landmarks in
     full-image px (NaN where not detected); rotations (C, 3, 3) calibrated, camera 0 to
-    camera c (x_c = R_c @ x_0); path: the npz."""
+    camera c (x_c = R_c @ x_0), None when the file has no calibration; path: the npz."""
 
     cams: tuple[str, ...]
     K: np.ndarray
     size_wh: tuple[int, int]
     det_mask: np.ndarray
     uv: np.ndarray
-    rotations: np.ndarray
+    rotations: np.ndarray | None
     path: Path
 
     def camera(self, cam: int | str) -> int:
-        """Index of a camera given by index or serial."""
-        if isinstance(cam, str) and not cam.isdigit():
-            if cam not in self.cams:
+        """Index of a camera given by index (int) or serial (str)."""
+        if isinstance(cam, str):
+            if cam in self.cams:
+                return self.cams.index(cam)
+            if not (cam.isdigit() and int(cam) < len(self.cams)):
                 raise DataError(f"camera {cam!r} not in {self.path} (cameras {list(self.cams)})")
-            return self.cams.index(cam)
         c = int(cam)
         if not 0 <= c < len(self.cams):
             raise DataError(f"camera index {c} out of range 0-{len(self.cams) - 1} in {self.path}")
         return c
 
+    def require_calibration(self) -> None:
+        if self.rotations is None:
+            raise DataError(f"{self.path} has no calibrated rotations (pair_0_c_R): needed for the reference")
+
     def pair_rotation(self, a: int, b: int) -> np.ndarray:
         """Calibrated R of the pair (a, b): x_b = R @ x_a. (3, 3)"""
+        self.require_calibration()
         return self.rotations[b] @ self.rotations[a].T
 
 
@@ -93,7 +99,8 @@ _NPZ_KEYS = ("cams", "K", "image_size_wh", "det_mask", "img_landmarks_norm", "pa
 
 def load_capture(path: str | Path | None = None) -> Capture:
     """Read the capture's npz (default `capture_npz()`), checked; DataError naming the file
-    and the key otherwise. Reads the 2D landmarks and the calibration only."""
+    and the key otherwise. Reads the 2D landmarks, intrinsics and, where present, the
+    calibrated rotations; never the 3D world landmarks (`mediapipe_world` does)."""
     path = Path(path) if path is not None else capture_npz()
     if not path.is_file():
         raise DataError(f"capture file missing: {path} (see ../shared/data/multiview_real/README.md)")
@@ -106,9 +113,12 @@ def load_capture(path: str | Path | None = None) -> Capture:
             n = len(cams)
             # Camera c's rotation from camera 0 via the pair (0, c); the calibration's pairs
             # close exactly (checked below), so any spanning set gives the same rotations.
-            rots = [np.eye(3)] + [np.asarray(z[f"pair_0_{c}_R"], dtype=np.float64) for c in range(1, n)]
+            # Optional: the unlabeled pairs need none of it, only the reference does.
+            names = [f"pair_0_{c}_R" for c in range(1, n)]
+            have_r = all(k in z.files for k in names)
+            rots = [np.eye(3)] + [np.asarray(z[k], dtype=np.float64) for k in names] if have_r else None
             pair_r = {(int(a), int(b)): np.asarray(z[f"pair_{int(a)}_{int(b)}_R"], dtype=np.float64)
-                      for a, b in z["pairs"]}
+                      for a, b in z["pairs"] if f"pair_{int(a)}_{int(b)}_R" in z.files} if have_r else {}
             K = np.asarray(z["K"], dtype=np.float64)
             w, h = (int(v) for v in z["image_size_wh"])
             det = np.asarray(z["det_mask"], dtype=bool)
@@ -122,7 +132,7 @@ def load_capture(path: str | Path | None = None) -> Capture:
     if K.shape != (n, 3, 3) or det.shape[0] != n or lm.shape != det.shape + (21, 3):
         raise DataError(f"{path}: K {K.shape}, det_mask {det.shape}, img_landmarks_norm {lm.shape} "
                         f"do not match {n} cameras")
-    rotations = np.stack(rots)
+    rotations = np.stack(rots) if rots is not None else None
     for (a, b), r in pair_r.items():
         gap = np.linalg.norm(r - rotations[b] @ rotations[a].T)
         if gap > 1e-6:
@@ -255,6 +265,7 @@ def camera_centres(capture: Capture, iters: int = 20) -> np.ndarray:
     Every pair's 2D correspondences give one linear coplanarity equation
     (d_a x d_b) . (C_b - C_a) = 0 with d the rays in camera 0's axes; C_0 = 0, solved by
     SVD with Cauchy-reweighted rows; the sign puts the hand in front of the cameras."""
+    capture.require_calibration()
     n = len(capture.cams)
     rays = np.stack([_bearings(np.nan_to_num(capture.uv[c]), capture.K[c]) @ capture.rotations[c]
                      for c in range(n)])  # (C, F, 21, 3) rows in camera 0's axes: R_c^T d
@@ -292,6 +303,7 @@ def triangulate(capture: Capture, centres: np.ndarray, max_px: float = 15.0,
     centres: (C, 3) in camera 0's frame. Returns points (F, 21, 3) in camera 0's frame (unit
     of `centres`; NaN where fewer than min_views views remain), the reprojection error
     (C, F, 21) px (NaN for views not used) and the views used (C, F, 21) bool."""
+    capture.require_calibration()
     n, f = capture.det_mask.shape
     proj = np.stack([np.hstack([capture.rotations[c], -(capture.rotations[c] @ centres[c])[:, None]])
                      for c in range(n)])  # (C, 3, 4) normalised-coordinate cameras
