@@ -96,15 +96,29 @@ def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_siz
 
 def model_predictions(path: str | Path, capture, cams_frames: dict[int, np.ndarray], crops: dict) -> dict:
     """One checkpoint on every camera's crops: {cam: dict(frames, joints (N, 21, 3) mm
-    wrist-aligned, conf (N, 21), uv (N, 21, 2) full-image px)}, plus its learned R if any."""
+    wrist-aligned, conf (N, 21), uv (N, 21, 2) full-image px)}, plus its learned R if any.
+    Cached in runs/real/predictions/ by the checkpoint's and the crops' SHA-256."""
+    import hashlib
+
     import torch
 
-    from adapter.checkpoint import load_checkpoint
+    from adapter.checkpoint import file_sha256, load_checkpoint
     from adapter.predict import predict_crops
     from handpose.crop import crop_to_full
 
+    path = ROOT / path if not Path(path).is_absolute() else Path(path)
+    h = hashlib.sha256(file_sha256(path).encode())
+    for c in sorted(cams_frames):
+        h.update(crops[c][0].tobytes())
+    cache = RUNS_DIR / "predictions" / f"{h.hexdigest()[:20]}.npz"
+    model, payload = load_checkpoint(path)
+    r = payload.get("rotation")
+    rotation = None if r is None else np.asarray(r, dtype=np.float64)
+    if cache.is_file():
+        with np.load(cache) as z:
+            return {"cams": {c: {k: z[f"{c}_{k}"] for k in ("frames", "joints", "conf", "uv")} for c in cams_frames},
+                    "rotation": rotation}
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
-    model, payload = load_checkpoint(ROOT / path if not Path(path).is_absolute() else path)
     bone = float(payload.get("reference_bone_mm", 80.0))
     out = {}
     for c, frames in cams_frames.items():
@@ -114,8 +128,9 @@ def model_predictions(path: str | Path, capture, cams_frames: dict[int, np.ndarr
         conf = np.concatenate([q.confidence for q in preds])
         uv = crop_to_full(np.concatenate([q.uv for q in preds]), aff)
         out[c] = {"frames": frames, "joints": joints, "conf": conf, "uv": uv}
-    r = payload.get("rotation")
-    return {"cams": out, "rotation": None if r is None else np.asarray(r, dtype=np.float64)}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, **{f"{c}_{k}": v for c, d in out.items() for k, v in d.items()})
+    return {"cams": out, "rotation": rotation}
 
 
 def mediapipe_predictions(capture, cams_frames: dict[int, np.ndarray]) -> dict:
@@ -132,11 +147,16 @@ def mediapipe_predictions(capture, cams_frames: dict[int, np.ndarray]) -> dict:
     return {"cams": out, "rotation": None}
 
 
-def _camera_row(pred: dict, gt: np.ndarray) -> dict:
+def _camera_row(pred: dict, gt: np.ndarray, k: np.ndarray) -> dict:
+    """Mono of one camera, and the 2D error: the method's 2D joints (full-image px) against
+    the reference projected into that camera (for MediaPipe, its reprojection error)."""
     from handpose.metrics import joint_errors, pck_auc
 
     err = joint_errors(pred["joints"], gt)
-    return {"frames": int(len(gt)), "mono": float(err.mean()), "auc_20_50": pck_auc(err)}
+    proj = gt @ k.T
+    err_2d = np.linalg.norm(pred["uv"] - proj[..., :2] / proj[..., 2:], axis=-1)
+    return {"frames": int(len(gt)), "mono": float(err.mean()), "auc_20_50": pck_auc(err),
+            "px_2d_median": float(np.median(err_2d)), "px_2d_mean": float(err_2d.mean())}
 
 
 def _pair_row(p1: dict, p2: dict, g1: np.ndarray, g2: np.ndarray, r_calib: np.ndarray,
@@ -198,13 +218,23 @@ def markdown(report: dict) -> str:
               f"{ref['reprojection_px_median']:.1f} px, 90th percentile {ref['reprojection_px_p90']:.1f} px.",
               "- Camera centres (not in the capture's files) from MediaPipe's 2D with the calibrated rotations; "
               "worst view dropped while > 15 px.", "- Crops for every network: square boxes of 1.375x the extent "
-              "of MediaPipe's 2D (the generator's margin range is 1.15-1.6), no mirroring (right hand).", "",
+              "of MediaPipe's 2D (the generator's margin range is 1.15-1.6), no mirroring (right hand). "
+              "MediaPipe's boxes are a detector's output, not a label; no network sees a reference.",
+              "- MediaPipe (world): MediaPipe Hands 0.10.21's world landmarks from the capture's npz, each camera "
+              "and frame on its own; Dual-M fuses its two views like the networks' (plain average after R).",
+              "- Adapted: `python -m adapter adapt` (main's CLI defaults: lr 5e-4, alpha 0.7, ABM + RGR, R "
+              "momentum 0.999; here fp32, batch 16) of the shipped cross-domain model on the pair's exported "
+              "crops (view1/ view2/ folder, no label), initial R from all of the pair's frames; its learned R "
+              "is the bundle's R.", "",
               "## Per camera: Mono (mean joint error of the camera's own prediction)", "",
               f"> {CAVEAT}", ""]
     methods = list(report["methods"])
-    lines += ["| camera | frames | " + " | ".join(methods) + " |", "| --- | --- |" + " --- |" * len(methods)]
+    lines += ["Mono in mm; in brackets the median 2D error in px of the method's 2D joints against the reference "
+              "reprojected into the camera (for MediaPipe its own reprojection error, small by construction).", "",
+              "| camera | frames | " + " | ".join(methods) + " |", "| --- | --- |" + " --- |" * len(methods)]
     for c, row in cams.items():
-        lines.append(f"| {c} | {row['frames']} | " + " | ".join(fmt(row[m]["mono"]) for m in methods) + " |")
+        lines.append(f"| {c} | {row['frames']} | " + " | ".join(
+            f"{fmt(row[m]['mono'])} ({fmt(row[m]['px_2d_median'])} px)" for m in methods) + " |")
     lines += ["", "## Per pair", "", f"> {CAVEAT}", "",
               "Dual-M with R from: the paper's 3D-only initialisation (per-frame Kabsch of the two views' "
               "predictions, chordal mean), `handpose.rotation.estimate_rotation` with the intrinsics (2D + 3D), "
@@ -272,7 +302,7 @@ def evaluate_all() -> int:
         print(f"predicted {name} ({time.perf_counter() - t0:.0f} s)", flush=True)
     gts = {c: ref.joints[c, cams_frames[c]] for c in range(n)}
     cameras = {capture.cams[c]: {"index": c, "frames": int(len(cams_frames[c])),
-                                 **{m: _camera_row(p["cams"][c], gts[c]) for m, p in methods.items()}}
+                                 **{m: _camera_row(p["cams"][c], gts[c], capture.K[c]) for m, p in methods.items()}}
                for c in range(n)}
     adapted = adapted_runs()
     pairs, adaptation = {}, {}
