@@ -260,6 +260,7 @@ def markdown(report: dict) -> str:
     if report["adaptation"]:
         lines += ["", "## What S2DHand's adaptation gains (shipped cross-domain -> adapted, same pair, same frames)",
                   "", f"> {CAVEAT}", "",
+                  "Minutes: the run's wall time on 2 cores shared with other work (load about 15), fp32.", "",
                   "| pair | epochs x steps (batch) | minutes | Mono-M | Dual-M paper R | Dual-M learned R "
                   "| R err initial -> learned |", "| --- | --- | --- | --- | --- | --- | --- |"]
         for key, g in report["adaptation"].items():
@@ -348,9 +349,11 @@ def evaluate_all() -> int:
         done = [k for k, p in pairs.items() if f"adapted {src}" in p["methods"]]
         if done and len(done) < len(pairs):
             mean[f"shipped {src} (adapted pairs only)"] = _mean([pairs[k]["methods"][f"shipped {src}"] for k in done])
-    commands = ["python bench/bench_real.py adapt --pairs " + " ".join(
-                    sorted({k.split(" ")[0] for k in adaptation}) or ["0-2", "1-3", "2-3"]) + " --epochs 3 --batch-size 16",
-                "python bench/bench_real.py"]
+    by_length: dict[tuple[int, int], list[str]] = {}
+    for key, g in adaptation.items():
+        by_length.setdefault((g["epochs"], g["batch_size"]), []).append(key.split(" ")[0])
+    commands = [f"python bench/bench_real.py adapt --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
+                for (e, bs), keys in sorted(by_length.items())] + ["python bench/bench_real.py"]
     report = {"machine": machine(), "caveat": CAVEAT, "reference": ref.summary(),
               "capture": str(capture.path), "images": str(root), "box_margin": 1.375,
               "methods": {m: ("MediaPipe Hands 0.10.21 world landmarks (from the capture's npz)" if m.startswith("MediaPipe")
