@@ -1,4 +1,9 @@
-"""`python -m adapter COMMAND ...`: the offline tools, one subcommand each."""
+"""`python -m adapter COMMAND ...`: the offline tools, one subcommand each.
+
+One error boundary for all of them: the adapter's own errors (adapter.errors.user_errors:
+a corrupt checkpoint, a missing data set, a setting out of range) end as one line
+`error: ...` on stderr and exit status 1; any other exception is a bug and keeps its
+traceback."""
 
 from __future__ import annotations
 
@@ -12,6 +17,9 @@ COMMANDS = {
     "experiments": ("adapter.experiments", "the paper's tables on the synthetic headsets, resumable"),
     "study": ("adapter.study", "Fig. 6 / Fig. 7: initial R against N, pseudo-label error with and without RGR"),
     "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
+    "worker": ("adapter.worker", "re-adaptation jobs: claim one from the job store, adapt, export, check"),
+    "check": ("adapter.check", "the label-free check of a re-adapted model against the R-reinitialised baseline"),
+    "export": ("adapter.export", "a model bundle: DetNet + R as one dual-view ONNX graph, parity-checked"),
 }
 
 
@@ -22,8 +30,14 @@ def main(argv: list[str] | None = None) -> int:
         for name, (_, help_) in COMMANDS.items():
             print(f"  {name:<10} {help_}")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
+    from adapter.errors import user_errors
+
     module = importlib.import_module(COMMANDS[argv[0]][0])
-    return module.main(argv[1:])
+    try:
+        return module.main(argv[1:])
+    except user_errors() as exc:
+        print("error: " + " ".join(str(exc).split()), file=sys.stderr)  # one line, whatever the message
+        return 1
 
 
 if __name__ == "__main__":
