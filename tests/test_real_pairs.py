@@ -8,13 +8,18 @@ import numpy as np
 import pytest
 
 from adapter.data import real_pairs as rp
-from adapter.data.datasets import LABEL_KEYS_SINGLE, PAIR_LABEL_KEYS, DataError, FolderPairDataset
+from adapter.data.datasets import DataError, FolderPairDataset
 from handpose.geometry import axis_angle_to_matrix
 
 HAVE_SHARED = rp.capture_npz().is_file() and rp.images_dir().is_dir()
 needs_shared = pytest.mark.skipif(not HAVE_SHARED, reason=f"real capture not here: {rp.capture_npz()} / "
                                   f"{rp.images_dir()} (adapter.paths.shared_dir(); set S2DHAND_SHARED)")
 ITEM_KEYS = {"image1", "image2", "frame", "name", "cam1", "cam2", "side", "mirrored"}
+# Every label / reference key a loader of this project has used (generated pairs, STB,
+# AssemblyHands) and the reference's own names: none may be in an adaptation item.
+LABEL_KEYS = {"joints", "uv", "visible", "joints1", "joints2", "uv1", "uv2", "visible1", "visible2",
+              "K", "K1", "K2", "crop_affine", "crop_affine1", "crop_affine2", "R", "rotation",
+              "reference", "reference1", "reference2", "world1", "world2", "box1", "box2"}
 
 
 # --------------------------------------------------------------------- synthetic cameras
@@ -103,7 +108,7 @@ def test_pairs_of_the_capture_are_crops_without_any_label():
     for i in range(len(ds)):
         item = ds[i]
         assert set(item) == ITEM_KEYS  # no label, reference, rotation or 3D key at all
-        assert not set(item) & (set(PAIR_LABEL_KEYS) | set(LABEL_KEYS_SINGLE))
+        assert not set(item) & LABEL_KEYS
         for k in ("image1", "image2"):
             x = item[k].numpy()
             assert x.shape == (3, 128, 128) and x.dtype == np.float32
@@ -140,7 +145,7 @@ def test_exported_folder_is_what_adaptation_opens_and_it_has_no_label(tmp_path):
     assert isinstance(opened, FolderPairDataset) and len(opened) == 4
     for i in range(4):
         item, want = opened[i], ds[i]
-        assert not set(item) & (set(PAIR_LABEL_KEYS) | set(LABEL_KEYS_SINGLE))
+        assert not set(item) & LABEL_KEYS
         assert item["name"] == want["name"]
         # Lossless: the adapter trains on exactly the crops the evaluation predicts.
         assert np.array_equal(item["image1"].numpy(), want["image1"].numpy())
