@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from service.adaptation import Adaptations, JobSettings
-from service.api import adaptations, bundles, health, layout, pose
+from service.api import adaptations, bundles, health, layout, pose, viewer
 from service.batching import MicroBatcher
 from service.config import Settings
 from service.engine import EngineOptions
@@ -35,7 +35,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         max_archive_members=settings.max_archive_members, warmup_batch=settings.max_batch)
     registry.on_activate = lambda bundle_id: (metrics.set_active(bundle_id), metrics.swaps.inc())
     batcher = MicroBatcher(settings.max_batch, settings.max_wait_ms, settings.max_queue,
-                           on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set)
+                           on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set,
+                           adaptive=settings.adaptive_batching)
     streams = StreamTracker(settings.stream_margin, settings.stream_ttl_s, settings.max_streams)
     jobs = Adaptations(settings.data_dir, registry, JobSettings())
     jobs.attach_metrics(metrics.registry)
@@ -67,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(bundles.router)
     app.include_router(adaptations.router)
     app.include_router(layout.router)
+    app.include_router(viewer.router)
 
     def limit_for(method: str, path: str) -> int:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":
