@@ -323,10 +323,25 @@ def calibration_crops(root: str | Path, split: str = "adapt", limit: int = 64) -
     return ParityCrops(x1, x2, m, f"{len(x1) // 2} pairs of {root} ({split}), as given and mirrored")
 
 
-def quantize_int8(fp32: Path, out: Path, calib: ParityCrops, batch: int = 8) -> None:
-    """ONNX Runtime static quantisation, QDQ, per-channel int8 weights, activations calibrated
-    (MinMax) on `calib`. Only the DetNet convolutions are quantised (op_types Conv): the
-    argmax/gather read-out and the fusion stay fp32, so peaks and R keep full precision."""
+def int8_excluded_convs(model_path: Path) -> list[str]:
+    """Conv nodes int8 leaves in fp32: the stem (its int8 input and output moved joints by
+    11 mm on average against 3.4 mm with it in fp32, measured on headset crops; it is 1.3 %
+    of the MACs) and the heads' 1x1 prediction convolutions (heatmap logits and the location
+    maps: quantised, the sigmoid heatmaps tie and the argmax read-out jumps)."""
+    import onnx
+
+    proto = onnx.load(str(model_path))
+    keep = ("model.resnet50.conv1.", ".prediction.")
+    return [n.name for n in proto.graph.node
+            if n.op_type == "Conv" and len(n.input) > 1 and any(k in n.input[1] for k in keep)]
+
+
+def quantize_int8(fp32: Path, out: Path, calib: ParityCrops, batch: int = 8) -> dict:
+    """ONNX Runtime static quantisation, QDQ, per-channel int8 weights, uint8 activations
+    calibrated (MinMax) on `calib`. Only convolutions are quantised, less `int8_excluded_convs`;
+    the argmax/gather read-out and the fusion stay fp32, so R keeps full precision.
+    Returns what was done, for the manifest."""
+    import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -343,13 +358,14 @@ def quantize_int8(fp32: Path, out: Path, calib: ParityCrops, batch: int = 8) -> 
 
     pre = out.with_name(out.stem + ".pre.onnx")
     quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+    excluded = int8_excluded_convs(pre)
     quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    weight_type=QuantType.QInt8, activation_type=QuantType.QInt8,
-                    op_types_to_quantize=["Conv"], extra_options={"ActivationSymmetric": True})
+                    weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
+                    op_types_to_quantize=["Conv"], nodes_to_exclude=excluded)
     pre.unlink(missing_ok=True)
-    import onnx
-
     onnx.checker.check_model(onnx.load(str(out)), full_check=True)
+    return {"method": "onnxruntime quantize_static, QDQ, per-channel QInt8 weights, QUInt8 activations, MinMax",
+            "fp32_convs": len(excluded), "calibration_pairs": len(calib)}
 
 
 # --------------------------------------------------------------------------- sources
@@ -522,9 +538,9 @@ def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_cro
             raise BundleError(f"ONNX Runtime does not match torch on {crops.source}: "
                               f"{json.dumps(parity['fp32'])}; nothing written")
         if precision == "int8":
-            quantize_int8(fp32, tmp / MODEL_FILE, calibration)
+            how = quantize_int8(fp32, tmp / MODEL_FILE, calibration)
             change = int8_change(got, run_session(_session(tmp / MODEL_FILE), crops), src.bone_mm)
-            change["calibration"] = calibration.source
+            change |= {"calibration": calibration.source, **how}
             parity["int8"] = change
             fp32.unlink()
             if change["joint_change_mean_mm"] > max_int8_change_mm:

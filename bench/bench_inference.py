@@ -124,7 +124,7 @@ def spawn(kind: str, bundle: str | None, batches: list[int], seconds: float, opt
 
 # --------------------------------------------------------------------------- bundles and accuracy
 
-def bench_bundles(trunks: list[str], data: Path) -> dict[tuple[str, str], Path]:
+def bench_bundles(trunks: list[str], data: Path, calibration_pairs: int = 32) -> dict[tuple[str, str], Path]:
     """(trunk, precision) -> bundle folder, exported here unless already there."""
     import torch
 
@@ -134,7 +134,7 @@ def bench_bundles(trunks: list[str], data: Path) -> dict[tuple[str, str], Path]:
     from adapter.paths import BUNDLES_DIR, DEFAULT_CHECKPOINT
 
     WORK.mkdir(parents=True, exist_ok=True)
-    calib = calibration_crops(data, "adapt", 64)
+    calib = calibration_crops(data, "adapt", calibration_pairs)
     parity = data_parity_crops(data, "adapt", ("top_left", "top_right"), 4)
     out: dict[tuple[str, str], Path] = {}
     for trunk in trunks:

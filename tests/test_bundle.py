@@ -236,3 +236,24 @@ def test_export_of_a_published_checkpoint_with_estimated_rotation(tmp_path: Path
     assert model.cfg.trunk == "faithful"
     with pytest.raises(BundleError, match="exactly one"):
         published_source(path, "h1", None, 0, None, 80.0)
+
+
+@pytest.mark.slow
+def test_int8_export_is_calibrated_on_headset_crops_and_states_its_change(tmp_path: Path):
+    from adapter.export import calibration_crops
+
+    data = generated_headset(tmp_path / "h", frames=4, split="adapt")
+    src = project_source(DEFAULT_CHECKPOINT, "stb", "identity")
+    crops = data_parity_crops(data, "adapt", ("top_left", "top_right"), limit=4)
+    path = write_bundle(src, tmp_path / "bundles", "int8", crops, calibration_crops(data, "adapt", 8))
+    m = verify_bundle(path)
+    assert m.precision == "int8" and m.bundle_id.startswith("stb-light-int8-")
+    assert m.parity["fp32"]["ok"]  # the fp32 graph it was quantised from passed parity first
+    change = m.parity["int8"]
+    assert 0.0 < change["joint_change_mean_mm"] < 5.0 and change["fp32_convs"] == 4
+    assert sorted(p.name for p in path.iterdir()) == ["checkpoint.pt", "manifest.json", "model.onnx"]
+    import onnx
+    ops = {n.op_type for n in onnx.load(str(path / "model.onnx")).graph.node}
+    assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+    out = Engine.load(path).run(crops.view1, crops.view2, crops.mirrored)
+    assert np.isfinite(out["fused1"]).all()
