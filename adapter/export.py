@@ -66,6 +66,7 @@ class DualViewGraph(nn.Module):
         # A buffer becomes a graph initializer named "rotation": the learned R is part of the model.
         self.register_buffer("rotation", torch.as_tensor(np.asarray(rotation), dtype=torch.float32).clone())
         self.register_buffer("mirror_sign", _FLIP.clone())
+        self.eval()  # the exporter traces the module as it is: BatchNorm must use its running statistics
 
     def forward(self, view1: torch.Tensor, view2: torch.Tensor, mirrored: torch.Tensor
                 ) -> tuple[torch.Tensor, ...]:

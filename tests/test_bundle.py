@@ -257,3 +257,21 @@ def test_int8_export_is_calibrated_on_headset_crops_and_states_its_change(tmp_pa
     assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
     out = Engine.load(path).run(crops.view1, crops.view2, crops.mirrored)
     assert np.isfinite(out["fused1"]).all()
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["--checkpoint", "no/such.pt", "--layout", "stb", "--rotation", "identity"], "does not exist"),
+    (["--checkpoint", str(DEFAULT_CHECKPOINT), "--layout", "stb"], "without a learned R"),
+    (["--checkpoint", str(DEFAULT_CHECKPOINT), "--layout", "stb", "--rotation", "no/r.json"], "rotation file not found"),
+])
+def test_export_command_errors_are_one_line(tmp_path: Path, args, expect):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    res = subprocess.run([sys.executable, "-m", "adapter.export", *args, "--out", str(tmp_path / "b")], cwd=root,
+                         capture_output=True, text=True)
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], res.stderr
+    assert not (tmp_path / "b").exists()
