@@ -438,8 +438,9 @@ def project_source(path: Path, layout: str | None, rotation: str | None) -> Sour
         prov.update({"kind": "adapted", "rotation_source": "adaptation",
                      "pre_trained_sha256": payload.get("source_sha256"), "adapt_config": cfg,
                      "pairs_fingerprint": payload.get("pairs_fingerprint"), "n_pairs": payload.get("n_pairs"),
-                     "steps": sum(int(h.get("steps", 0)) for h in payload.get("history", [])) or None,
                      "epochs": len(payload.get("history", []))})
+        if payload.get("n_pairs") and cfg.get("batch_size"):
+            prov["steps"] = prov["epochs"] * (int(payload["n_pairs"]) // int(cfg["batch_size"]))
         if "rotation0" in payload:
             prov["rotation0"] = torch.as_tensor(payload["rotation0"]).double().numpy().tolist()
         layout = layout or ("-".join(cams) if cams else None)

@@ -179,7 +179,7 @@ def test_export_of_an_adapted_checkpoint_carries_its_rotation_and_passes_parity(
     m = verify_bundle(path)
     assert m.parity["fp32"]["ok"] and "4 pairs" in m.parity["crops"]
     np.testing.assert_allclose(m.rotation, src.rotation)
-    assert m.provenance["pairs_fingerprint"] == payload["pairs_fingerprint"]
+    assert m.provenance["pairs_fingerprint"] == payload["pairs_fingerprint"] and m.provenance["steps"] == 2
     # the fused output uses the learned R (not identity): compare with numpy fusion
     eng = Engine.load(path)
     out = eng.run(crops.view1, crops.view2, crops.mirrored)

@@ -178,3 +178,27 @@ def test_engine_mono_m_equals_adapter_evaluate_on_the_same_crops(engine, torch_m
         theirs = evaluate_pair(ref[a], ref[b])["mono_m"]
         ours = evaluate_pair(mine[a], mine[b])["mono_m"]
         assert abs(theirs - ours) <= 0.1, (a, b, theirs, ours)
+
+
+def test_pose_postprocessing_units_mirroring_and_rotation():
+    from handpose.geometry import axis_angle_to_matrix
+    from handpose.pose import MIRROR, disagreement_deg, effective_rotation, postprocess_fused, postprocess_view
+
+    rng = np.random.default_rng(3)
+    j = rng.normal(size=(2, 21, 3))
+    uv = rng.uniform(0, 127, size=(2, 21, 2))
+    affine = np.tile(np.array([[0.5, 0.0, -10.0], [0.0, 0.5, -20.0]]), (2, 1, 1))
+    v = postprocess_view(j, np.full((2, 21), 0.5), uv, np.array([False, True]), np.array([80.0, 70.0]), affine)
+    np.testing.assert_allclose(v.joints[0], (j[0] - j[0, :1]) * 80.0)
+    np.testing.assert_allclose(v.joints[1], (j[1] - j[1, :1]) * 70.0 * np.array([-1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(v.uv_crop[1, :, 0], 127.0 - uv[1, :, 0])
+    np.testing.assert_allclose(v.uv_full[0], (uv[0] - [-10.0, -20.0]) / 0.5)
+    np.testing.assert_allclose(postprocess_fused(j, True, 1.0)[..., 0], -(j - j[:, :1])[..., 0])
+    r = axis_angle_to_matrix(np.array([0.2, 1.0, 0.3]), 40.0)
+    np.testing.assert_allclose(effective_rotation(r, [False, True]), np.stack([r, MIRROR @ r @ MIRROR]))
+    # mirrored views are related by M R M
+    a = j[0] - j[0, :1]
+    np.testing.assert_allclose(disagreement_deg((a @ MIRROR)[None], (a @ r.T @ MIRROR)[None], MIRROR @ r @ MIRROR),
+                               [0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="positive"):
+        postprocess_view(j, np.zeros((2, 21)), uv, False, -1.0)
