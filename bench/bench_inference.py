@@ -211,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--faithful-batches", type=int, nargs="+", default=[1, 8])
     p.add_argument("--seconds", type=float, default=6.0, help="timing budget per batch size (light)")
     p.add_argument("--skip-options", action="store_true")
+    p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--out", default="inference.json", help="file name under bench/results/")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--bundle", help=argparse.SUPPRESS)
     p.add_argument("--options", default="{}", help=argparse.SUPPRESS)
@@ -255,9 +257,9 @@ def main(argv: list[str] | None = None) -> int:
             res = spawn("ort", str(bundles[("light", "fp32")]), [1, 8], a.seconds / 2, opts)
             record["ort_options"].append({"options": opts, "b1_p50_ms": res["1"]["p50_ms"],
                                           "b8_ms_per_pair": res["8"]["p50_ms"] / 8})
-    print("accuracy on the test split ...", flush=True)
+    print("accuracy on the test split ...", flush=True) if not a.skip_accuracy else None
     acc_bundles = {f"{t} {p}": bundles[(t, p)] for t in a.trunks if t == "light" for p in ("fp32", "int8")}
-    if acc_bundles:
+    if acc_bundles and not a.skip_accuracy:
         record["accuracy"] = accuracy(acc_bundles, a.data)
     record["machine"]["load_1min_end"] = round(os.getloadavg()[0], 2)
     print_table(rows, [("trunk", "trunk", ""), ("engine", "engine", ""), ("batch", "batch", "d"),
@@ -275,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: Mono-M {acc[name]['mono_m']:.2f} mm, Dual-M {acc[name]['dual_m']:.2f} mm")
         print(f"adapter evaluate (torch): Mono-M {acc['adapter_evaluate_torch']['mono_m']:.2f} mm")
     print(f"machine: {info}; GEMM {gemm['gflops']:.1f} GFLOP/s")
-    write_json("inference.json", record)
+    write_json(a.out, record)
     return 0
 
 
