@@ -97,11 +97,14 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096, field: str | None =
 
 @dataclass(frozen=True)
 class EngineOptions:
-    """ONNX Runtime session settings. Measured on the 2-core AMD EPYC dev machine (light
-    trunk, fp32; bench/bench_inference.py): ORT_ENABLE_ALL beat ENABLE_EXTENDED / BASIC, and
-    sequential execution beat parallel (the graph is one chain of convolutions, so inter-op
-    parallelism only adds thread hand-offs). intra_op_threads None leaves ORT's default
-    (one thread per physical core), which measured as fast as the best explicit count."""
+    """ONNX Runtime session settings, measured with bench/bench_inference.py (light trunk, fp32,
+    2-core AMD EPYC shared with other sessions, load 5; bench/results/inference_light_rerun.json):
+    ORT_ENABLE_ALL beat EXTENDED / BASIC (218 against 285 / 259 ms at batch 1) and sequential
+    execution beat parallel (218 against 332 ms: the graph is one chain of convolutions, so
+    inter-op parallelism only adds hand-offs). One intra-op thread was fastest on that busy
+    machine (130 against 218 ms with ORT's default, one thread per core): with other work on
+    the cores, set intra_op_threads=1 (or the cores left free); None keeps ORT's default,
+    meant for a machine the engine has to itself, where it was not measured here."""
 
     intra_op_threads: int | None = None
     inter_op_threads: int | None = None
