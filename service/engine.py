@@ -98,13 +98,12 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096, field: str | None =
 @dataclass(frozen=True)
 class EngineOptions:
     """ONNX Runtime session settings, measured with bench/bench_inference.py (light trunk, fp32,
-    2-core AMD EPYC shared with other sessions, load 5; bench/results/inference_light_rerun.json):
-    ORT_ENABLE_ALL beat EXTENDED / BASIC (218 against 285 / 259 ms at batch 1) and sequential
-    execution beat parallel (218 against 332 ms: the graph is one chain of convolutions, so
-    inter-op parallelism only adds hand-offs). One intra-op thread was fastest on that busy
-    machine (130 against 218 ms with ORT's default, one thread per core): with other work on
-    the cores, set intra_op_threads=1 (or the cores left free); None keeps ORT's default,
-    meant for a machine the engine has to itself, where it was not measured here."""
+    2-core AMD EPYC; bench/results/inference_quiet.json, load 1.8): ORT_ENABLE_ALL beat
+    EXTENDED / BASIC (40.7 against 51.0 / 51.8 ms at batch 1) and sequential execution beat
+    parallel (123 ms: the graph is one chain of convolutions, inter-op parallelism only adds
+    hand-offs); ORT's default thread count (one per core) beat one thread (75.8 ms). With other
+    work on the cores (load 5, inference_light_rerun.json) one thread was faster (130 against
+    218 ms): set intra_op_threads to the cores the engine really has."""
 
     intra_op_threads: int | None = None
     inter_op_threads: int | None = None
