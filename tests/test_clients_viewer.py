@@ -6,6 +6,7 @@ the STB answer is saved to docs/viewer.png. Skipped, with the reason, without Ch
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
@@ -17,6 +18,8 @@ from service_harness import ADMIN_TOKEN, ROOT, STB
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 DRIVER = shutil.which("chromedriver")
+# The committed screenshot is rewritten only on request (S2DHAND_UPDATE_SCREENSHOT=1), so a
+# test run leaves the work tree as it found it.
 SCREENSHOT = ROOT / "docs" / "viewer.png"
 # The viewer's joint colours (viewer.js): wrist, then thumb .. little.
 PALETTE = {(0, 0, 0), (0xE6, 0x19, 0x4B), (0xF5, 0x82, 0x31), (0x3C, 0xB4, 0x4B), (0x43, 0x63, 0xD8), (0x91, 0x1E, 0xB4)}
@@ -81,7 +84,7 @@ def _check_points(driver, key: str) -> list[list[float]]:
     return drawn
 
 
-def test_viewer_poses_the_stb_pair_and_an_uploaded_pair(browser, service_server):
+def test_viewer_poses_the_stb_pair_and_an_uploaded_pair(browser, service_server, tmp_path):
     d = browser
     d.get(service_server.url + "/")
     assert d.title == "S2DHand viewer"
@@ -94,8 +97,8 @@ def test_viewer_poses_the_stb_pair_and_an_uploaded_pair(browser, service_server)
         active = c.bundles().active
     _wait(d, f"return document.getElementById('bundle').textContent.includes({active!r})", 30)
     _wait(d, "return document.getElementById('alarm').textContent.startsWith('layout ')", 30)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    assert d.save_screenshot(str(SCREENSHOT))
+    shot = SCREENSHOT if os.environ.get("S2DHAND_UPDATE_SCREENSHOT") == "1" else tmp_path / "viewer.png"
+    assert d.save_screenshot(str(shot)) and shot.stat().st_size > 0
 
     # the 3D view turns with the mouse
     from selenium.webdriver.common.action_chains import ActionChains
