@@ -287,7 +287,11 @@ def test_the_in_domain_diagnosis_changes_settings_not_code(tiny_sets, tiny_model
     assert (c["freeze_bn"], c["bone_norm"], c["loss_heatmap"], c["bf16"]) == (True, False, 0.0, False)
     p = predict_split(load_checkpoint(tiny_model)[0], tiny_sets / "h1", "test", cameras=cams)
     np.testing.assert_allclose(log["rotation0"], true_rotation(p[cams[0]], p[cams[1]]), atol=1e-12)
-    # BatchNorm frozen: the adapted model keeps the pre-trained statistics
-    pre, adapted = load_checkpoint(tiny_model)[0].state_dict(), load_checkpoint(log["checkpoint"])[0].state_dict()
-    stats = [k for k in pre if k.endswith("running_mean")]
-    assert stats and all(torch.equal(pre[k], adapted[k]) for k in stats)
+    # BatchNorm frozen: the student never updates its statistics; the teacher's average of
+    # equal values moves only by rounding
+    pre = load_checkpoint(tiny_model)[0].state_dict()
+    student = torch.load(tmp_path / "work" / name / "last.pt", weights_only=True)["state_dict"]
+    adapted = load_checkpoint(log["checkpoint"])[0].state_dict()
+    stats = [k for k in pre if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(pre[k], student[k]) for k in stats)
+    assert all(torch.allclose(pre[k], adapted[k], rtol=1e-5, atol=1e-6) for k in stats)
