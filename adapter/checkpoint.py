@@ -5,7 +5,6 @@ interrupted save never leaves a half-written checkpoint behind."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -14,19 +13,11 @@ import torch
 
 from adapter.detnet import DetNet, DetNetConfig, check_state_dict
 from adapter.errors import CheckpointError
+from handpose.bundle import file_sha256  # one hash for bundles and checkpoints (re-exported)
 
 __all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint"]
 
 FORMAT = "s2dhand-detnet/1"
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (hex): what identifies a checkpoint, whatever its name."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_checkpoint(path: str | Path, model: DetNet, **extra: Any) -> Path:
