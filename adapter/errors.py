@@ -3,8 +3,7 @@ as opposed to a bug. `python -m adapter` turns every one of them into one line
 `error: ...` on stderr and exit status 1 (adapter/__main__.py); anything else keeps its
 traceback. Messages name the file or setting and say what to do.
 
-The data loaders' `DataError` is kept with them (adapter.data.datasets) and is one of
-these too (`user_errors`)."""
+The data loaders' `DataError` (adapter.data) is an AdapterError too."""
 
 from __future__ import annotations
 
@@ -31,8 +30,6 @@ class TrainingError(AdapterError, FloatingPointError):
 
 
 def user_errors() -> tuple[type[Exception], ...]:
-    """The exception types the command line reports as one line: these and the loaders'
-    DataError (imported here, not at module level, so that this module stays import-free)."""
-    from adapter.data.datasets import DataError
-
-    return AdapterError, DataError
+    """The exception types the command line reports as one line (the loaders' DataError
+    among them: it is an AdapterError)."""
+    return (AdapterError,)

@@ -14,12 +14,13 @@ import cv2
 import numpy as np
 import torch
 
+from adapter.errors import AdapterError
 from handpose import crop
 from handpose.crop import INPUT_SIZE, crop_image, full_image_box, normalise_image
 from handpose.skeleton import mirror_joints, mirror_uv
 
 
-class DataError(ValueError):
+class DataError(AdapterError):
     """A data file that is missing, unreadable or inconsistent; the message names it."""
 
 
