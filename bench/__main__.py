@@ -19,6 +19,8 @@ HERE = Path(__file__).resolve().parent
 # what a benchmark needs beyond the repository, where it needs anything: it is left out of `all`
 NEEDS = {"bench_precision": "a generated source set (--data data/source)",
          "bench_rotation": "../shared/data/multiview_real (or a PATH.npz)",
+         "bench_real": "../shared/data/real_pairs and multiview_real",
+         "bench_inference": "a generated headset set (--data data/h1)",
          "bench_check": "a generated headset set (--data data/h2_tiny: python -m adapter.data synth --domain headset "
                         "--rig rigs/headset2.json --frames 60 --out data/h2_tiny)"}
 

@@ -13,7 +13,7 @@ them the report's predicted error of the combined + delay estimate (covered: tru
 predicted), its acceptable() at the default threshold, and the six pairs made cycle
 consistent by joint rotation averaging over the four cameras (handpose.rotation.averaging).
 Nothing here is fitted on these pairs: the predicted error's constants come from the
-synthetic sweep (bench/bench_rotation_sweep.py --calibrate).
+synthetic sweep (python -m bench.bench_rotation_sweep --calibrate).
 Prints a table and writes bench/results/rotation_real.json.
 """
 
@@ -177,7 +177,7 @@ def main() -> None:
     best = min(medians, key=medians.get)
     print(f"best estimate: {best}, median {medians[best]:.2f} deg over {len(rows)} pairs")
     write_json("rotation_real.json", _finite({
-        "machine": machine(), "data": str(path), "command": "python bench/bench_rotation.py",
+        "machine": machine(), "data": str(path), "command": "python -m bench.bench_rotation",
         "settings": {"threshold_px": args.threshold_px, "scale_px": args.scale_px},
         "estimates": {
             "3d_chordal": "per-frame Kabsch on wrist-aligned world landmarks, chordal L2 mean",

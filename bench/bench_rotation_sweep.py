@@ -1,6 +1,6 @@
 """Relative rotation on synthetic camera pairs: error surface, predicted-error coverage, RANSAC variants.
 
-    .venv/bin/python bench/bench_rotation_sweep.py [--pairs 4] [--seed 0] [--calibrate]
+    .venv/bin/python -m bench.bench_rotation_sweep [--pairs 4] [--seed 0] [--calibrate]
 
 Every estimate of `handpose.rotation.estimate_rotation` (frame times given, as on the real
 capture) on synthetic pairs from `handpose.rotation.synthetic`: realistic predictions (about
@@ -24,15 +24,12 @@ reported sweep never sees those pairs.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(ROOT))
 
 from adapter.data.rig import load_rig  # noqa: E402  (numpy only)
 from bench.common import machine, print_table, write_json  # noqa: E402
@@ -212,7 +209,7 @@ def main() -> None:
               f"{cal['median_predicted_narrow_deg']:.2f} deg narrow); "
               f"coverage by frames and angle: {cal['coverage_by']}")
         write_json("rotation_calibration.json", _finite({"machine": machine(), "seed": seed,
-                                                 "command": "python bench/bench_rotation_sweep.py --calibrate",
+                                                 "command": "python -m bench.bench_rotation_sweep --calibrate",
                                                  "constants_in_use": _constants(), "fit": cal, "pairs": rows}))
         return
     # RANSAC variants on the 80-frame generator pairs (same pairs, same everything else).
@@ -292,7 +289,7 @@ def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed
                      ("cov", "coverage", ".0%"), ("sec", "s/estimate", ".2f")])
     write_json("rotation_sweep.json", _finite({
         "machine": machine(), "seed": seed, "pairs_per_cell": per_cell,
-        "command": f"python bench/bench_rotation_sweep.py --pairs {per_cell} --seed {seed}",
+        "command": f"python -m bench.bench_rotation_sweep --pairs {per_cell} --seed {seed}",
         "note": "other work shared this 2-core machine; seconds are indicative only",
         "constants": _constants(), "summary": summary, "table": table, "ransac_variants": vt, "pairs": rows}))
 
