@@ -134,8 +134,8 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     assert torch.equal(pa["rotation"], pb["rotation"])
 
 
-# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
-# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
+# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
 @pytest.mark.slow
 def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_model, tmp_path, capsys):
     """A retrained model saved under the old name must not pick up the old run's state (it
@@ -161,7 +161,7 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     # the runner starts such a cell afresh instead of reporting the old model's result
     args = ["table2", "--pretrained", f"cross={model}", "--data", str(tiny_sets / "h1"), "--out",
             str(tmp_path / "t2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
-            "--limit", "8", "--pairs", "top_left-bottom_right"]
+            "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
     assert experiments_cli(args) == 0
     (tmp_path / "t2" / "cells" / "cross_h1_top_left-bottom_right.json").unlink()
     model.write_bytes(model.read_bytes() + b"\0")
@@ -170,15 +170,15 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     assert "starting afresh" in capsys.readouterr().out
 
 
-# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
-# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
+# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
 @pytest.mark.slow
 def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     args = ["table2", "--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"),
             "--out", str(tmp_path / "table2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
-            "--limit", "8", "--pairs", "top_left-bottom_right"]
+            "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
     assert experiments_cli(args) == 0
     cells = json.loads((tmp_path / "table2.json").read_text())
     assert len(cells) == 1 and cells[0]["pair"] == "top_left-bottom_right"
@@ -189,14 +189,14 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     assert "done, skipped" in capsys.readouterr().out
 
 
-# The experiment runner adapts with its defaults, bf16 among them, which this CPU emulates
-# (minutes a step on 2 cores); one batch (--limit 8) is all its bookkeeping needs.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
+# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
 @pytest.mark.slow
 def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     common = ["--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"), "--work", str(tmp_path / "work"),
-              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right"]
+              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
     assert experiments_cli(["table2", "--out", str(tmp_path / "table2"), *common]) == 0
     assert experiments_cli(["table3", "--out", str(tmp_path / "table3"), *common, "--variants", "both", "none",
                             "--reuse", str(tmp_path / "table2" / "cells")]) == 0
