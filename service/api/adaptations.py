@@ -120,10 +120,17 @@ def job_events(job_id: str, after: int = Query(0, ge=0), svc: Adaptations = Depe
         return {"events": svc.store.events(job_id, after=after)}
 
 
-@router.get("/{job_id}/logs", responses=ERRORS, response_class=PlainTextResponse, summary="the worker's output")
-def job_logs(job_id: str, tail: int = Query(200, ge=1, le=10000), svc: Adaptations = Depends(adaptations)) -> str:
+# The answer is plain text but its errors are the one JSON error body: declared per status, so
+# the schema says which is which (response_class=PlainTextResponse would document both as text).
+LOG_RESPONSES = {200: {"description": "the worker's output, its last `tail` lines",
+                       "content": {"text/plain": {"schema": {"type": "string"}}}}, **ERRORS}
+
+
+@router.get("/{job_id}/logs", responses=LOG_RESPONSES, summary="the worker's output")
+def job_logs(job_id: str, tail: int = Query(200, ge=1, le=10000),
+             svc: Adaptations = Depends(adaptations)) -> PlainTextResponse:
     with domain_errors():
-        return svc.runner.logs(svc.store.get(job_id), tail)
+        return PlainTextResponse(svc.runner.logs(svc.store.get(job_id), tail))
 
 
 @router.delete("/{job_id}", status_code=202, responses=ERRORS, summary="cancel a job (its worker is stopped)")
