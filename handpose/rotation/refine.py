@@ -162,15 +162,7 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     lam = 1e-3
     it = 0
     for it in range(1, max_iters + 1):
-        h = 1e-6
-        cols = []
-        for k in range(n_par):
-            step = np.zeros(6)
-            step[k] = h
-            dp, pp = residuals(*apply(r, t, delay, step))
-            dm, pm = residuals(*apply(r, t, delay, -step))
-            cols.append(np.concatenate([dp - dm, pp - pm]) / (2 * h))
-        jac = np.stack(cols, 1)
+        jac = _central_jacobian(residuals, apply, r, t, delay, n_par)
         # IRLS weights of the Cauchy loss on the data terms; the priors are plain quadratic.
         wts = np.concatenate([1.0 / (1.0 + (d / scale_px) ** 2), np.ones(len(p))])
         res = np.concatenate([d, p])
@@ -226,15 +218,7 @@ def _sandwich(c: Correspondences, r: np.ndarray, t: np.ndarray, delay: float, re
     small consistent distortion of one view's hand turns far) predict a large error.
     """
     d, p = residuals(r, t, delay)
-    h = 1e-6
-    cols = []
-    for k in range(n_par):
-        step = np.zeros(6)
-        step[k] = h
-        dp, pp = residuals(*apply(r, t, delay, step))
-        dm, pm = residuals(*apply(r, t, delay, -step))
-        cols.append(np.concatenate([dp - dm, pp - pm]) / (2 * h))
-    jac = np.stack(cols, 1)
+    jac = _central_jacobian(residuals, apply, r, t, delay, n_par)
     jd, jp = jac[:len(d)], jac[len(d):]
     wd = 1.0 / (1.0 + (d / scale_px) ** 2)
     h_data = jd.T @ (wd[:, None] * jd)
@@ -352,3 +336,17 @@ def _twist(r: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.linalg.norm(so3_log(a @ b.T))))
+
+
+def _central_jacobian(residuals, apply, r, t, delay, n_par: int, h: float = 1e-6) -> np.ndarray:
+    """Central-difference Jacobian (n_residuals, n_par) of the stacked data and prior residuals
+    at (r, t, delay), perturbing the first n_par of the 6 parameters by +-h. Shared by the
+    refinement's Gauss-Newton steps and its covariance at the optimum."""
+    cols = []
+    for k in range(n_par):
+        step = np.zeros(6)
+        step[k] = h
+        dp, pp = residuals(*apply(r, t, delay, step))
+        dm, pm = residuals(*apply(r, t, delay, -step))
+        cols.append(np.concatenate([dp - dm, pp - pm]) / (2 * h))
+    return np.stack(cols, 1)

@@ -17,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import jobs as J
 from service.adaptation import Adaptations, IntakeError
-from service.api.deps import require_admin
+from service.api.deps import json_object, require_admin
 from service.errors import ServiceError
 from service.schemas import ErrorBody
 
@@ -58,12 +58,7 @@ def _bool(value: Any, field: str) -> bool:
 async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) -> JSONResponse:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media == "application/json":
-        try:
-            body = await request.json()
-        except ValueError:
-            raise ServiceError(400, "invalid_json", "the body is not JSON") from None
-        if not isinstance(body, dict):
-            raise ServiceError(422, "invalid_request", "the body must be a JSON object")
+        body = await json_object(request)
         kind = body.get("source")
         if kind not in ("recent", "dataset"):
             raise ServiceError(422, "invalid_source", "source: 'recent' or 'dataset' (an archive is sent as multipart)",

@@ -55,3 +55,15 @@ def require_json(request: Request) -> None:
     if _media_type(request) != "application/json":
         raise ServiceError(415, "unsupported_media_type",
                            f"expected application/json, got {_media_type(request) or 'none'!r}")
+
+
+async def json_object(request: Request) -> dict:
+    """The request body as a JSON object, or the one error body (400 invalid_json, 422
+    invalid_request) for what is not one."""
+    try:
+        body = await request.json()
+    except ValueError:
+        raise ServiceError(400, "invalid_json", "the body is not JSON") from None
+    if not isinstance(body, dict):
+        raise ServiceError(422, "invalid_request", "the body must be a JSON object")
+    return body

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 
 from service.adaptation import Adaptations, IntakeError
-from service.api.deps import require_admin
+from service.api.deps import json_object, require_admin
 from service.errors import ServiceError
 from service.schemas import ErrorBody
 
@@ -27,12 +27,7 @@ def get_layout(svc: Adaptations = Depends(adaptations)) -> dict:
             description='{"name": "rig2", "intrinsics": {"K1": 3x3, "K2": 3x3, "image_size1": [w, h], '
                         '"image_size2": [w, h]} | null}; the alarm starts over.')
 async def put_layout(request: Request, svc: Adaptations = Depends(adaptations)) -> dict:
-    try:
-        body = await request.json()
-    except ValueError:
-        raise ServiceError(400, "invalid_json", "the body is not JSON") from None
-    if not isinstance(body, dict):
-        raise ServiceError(422, "invalid_request", "the body must be a JSON object")
+    body = await json_object(request)
     try:
         return {**svc.set_layout(body), "alarm": svc.alarm_status()}
     except IntakeError as exc:
