@@ -48,9 +48,9 @@ def test_heatmap_term_is_the_sum_of_per_joint_halves():
 def test_a_few_steps_lower_the_loss(rng):
     torch.manual_seed(0)
     model = build_detnet("light").train()
-    x = torch.rand(8, 3, 128, 128) - 0.5
-    joints = torch.from_numpy(random_hand(rng, 8)).float()
-    uv = torch.rand(8, 21, 2) * 127
+    x = torch.rand(4, 3, 128, 128) - 0.5
+    joints = torch.from_numpy(random_hand(rng, 4)).float()
+    uv = torch.rand(4, 21, 2) * 127
     targets = make_targets(joints, uv)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     losses = []

@@ -1,4 +1,9 @@
-"""End to end on tiny generated sets: render -> pre-train -> evaluate (-> adapt, test_adapt)."""
+"""End to end on tiny generated sets: render -> pre-train -> evaluate -> adapt.
+
+Every test that needs the generated sets and the pre-trained tiny model is marked slow (the
+fixtures alone take about half a minute on 2 cores and each adaptation tens of seconds);
+`make test-quick` covers the adaptation loop on in-memory pairs instead (test_adapt_log).
+"""
 
 import json
 from pathlib import Path
@@ -31,6 +36,7 @@ def tiny_model(tiny_sets):
     return Path(summary["checkpoint"])
 
 
+@pytest.mark.slow
 def test_evaluate_reports_every_camera_pair(tiny_sets, tiny_model, tmp_path, capsys):
     out = tmp_path / "baseline"
     assert evaluate_cli(["--checkpoint", str(tiny_model), "--data", str(tiny_sets / "h1"),
@@ -67,6 +73,7 @@ def _pairs_without_labels(tiny_sets, dst: Path) -> Path:
     return dst
 
 
+@pytest.mark.slow
 def test_adaptation_on_unlabeled_pairs_lowers_the_pseudo_label_loss(tiny_sets, tiny_model, tmp_path):
     from adapter.adapt import AdaptConfig, adapt
     from adapter.checkpoint import load_checkpoint
@@ -84,6 +91,7 @@ def test_adaptation_on_unlabeled_pairs_lowers_the_pseudo_label_loss(tiny_sets, t
     assert payload["n_pairs"] == 30 and len(payload["pairs_fingerprint"]) == 64
 
 
+@pytest.mark.slow
 def test_weight_3d_changes_where_the_3d_targets_count(tiny_sets, tiny_model, tmp_path):
     from adapter.adapt import AdaptConfig, adapt, load_pairs
 
@@ -114,6 +122,7 @@ def test_a_state_from_before_a_setting_existed_resumes_as_it_ran(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.slow
 def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     import torch
 
@@ -208,6 +217,7 @@ def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_pa
     assert "| cross | improved in both |" in (tmp_path / "table3.md").read_text()
 
 
+@pytest.mark.slow
 def test_study_writes_figures_and_tables(tiny_sets, tiny_model, tmp_path):
     from adapter.study import main as study_cli
 
@@ -224,6 +234,7 @@ def test_study_writes_figures_and_tables(tiny_sets, tiny_model, tmp_path):
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 2  # adapt and test, reused on a rerun
 
 
+@pytest.mark.slow
 def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_model, tmp_path, monkeypatch):
     """One inf in the loss must not reach Adam, the teacher or R: the step is logged as skipped."""
     import torch
@@ -253,6 +264,7 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
     assert np.isfinite(payload["rotation"].numpy()).all()
 
 
+@pytest.mark.slow
 def test_the_in_domain_diagnosis_changes_settings_not_code(tiny_sets, tiny_model, tmp_path):
     """docs/results/diagnostics/in_domain_cell.py is a thin caller of adapt: the true R as R0,
     oracle labels, frozen BatchNorm, one loss term, no bone normalisation, all through
