@@ -168,12 +168,27 @@ def read_joints(heatmaps: torch.Tensor, location: torch.Tensor
     peaks (B, J, 2) as (col, row) heatmap cells.
     """
     b, j, s, _ = heatmaps.shape
-    flat = heatmaps.reshape(b, j, s * s)
-    confidence, index = flat.max(-1)
-    loc = location.reshape(b, j, 3, s * s)
-    joints = torch.gather(loc, 3, index[:, :, None, None].expand(b, j, 3, 1)).squeeze(-1)
+    confidence, index = heatmaps.reshape(b, j, s * s).max(-1)
     peaks = torch.stack([index % s, torch.div(index, s, rounding_mode="floor")], -1)
-    return joints, confidence, peaks
+    return _gather(location, index), confidence, peaks
+
+
+def read_at_cells(location: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """Read each joint's location map at a given cell (a diagnosis's true cell, say).
+
+    location (B, J, 3, S, S), cells (B, J, 2) integer (col, row) heatmap cells, clamped
+    to the map -> joints (B, J, 3).
+    """
+    s = location.shape[-1]
+    cells = cells.long().clamp(0, s - 1)
+    return _gather(location, cells[..., 1] * s + cells[..., 0])
+
+
+def _gather(location: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """location (B, J, 3, S, S) at flat cell indices (B, J) -> (B, J, 3)."""
+    b, j, _, s, _ = location.shape
+    loc = location.reshape(b, j, 3, s * s)
+    return torch.gather(loc, 3, index[:, :, None, None].expand(b, j, 3, 1)).squeeze(-1)
 
 
 class DetNet(nn.Module):

@@ -31,7 +31,8 @@ from adapter.augment import AugmentConfig, augment_batch, batch_generator
 from adapter.checkpoint import load_checkpoint, save_checkpoint
 from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.detnet import build_detnet
-from adapter.loss import detnet_loss, make_targets
+from adapter.loss import WEIGHTS, LossWeights, detnet_loss, make_targets
+from adapter.probe import PooledProbe, probe_loss, trunk_features
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch, stop_on_signal
 from handpose.geometry import bone_length
 
@@ -61,7 +62,16 @@ class PretrainConfig:
     save_every: int = setting(0, "also save the resumable state every N steps of an epoch (0: at epoch ends)")
     init: str = setting("", "start from this checkpoint's weights (e.g. in-domain fine-tuning of the source "
                         "model); the optimiser and schedule start fresh; '': random")
+    loss_heatmap: float = setting(WEIGHTS.heatmap, "weight of the loss's heatmap term")
+    loss_delta: float = setting(WEIGHTS.delta, "weight of the delta (bone direction) term")
+    loss_location: float = setting(WEIGHTS.location, "weight of the location term")
+    probe_weight: float = setting(0.0, "also train adapter.probe's pooled-features joint regression on the "
+                                  "trunk, its loss times this (a diagnosis; 0: none)")
     augmentation: AugmentConfig = setting(default_factory=AugmentConfig, prefix="aug")
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location)
 
 
 @dataclass
@@ -127,7 +137,12 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     # channels_last: measured 25% faster for bf16 convolutions on this CPU (oneDNN/AMX).
     model = load_checkpoint(cfg.init, trunk=cfg.trunk)[0] if cfg.init else build_detnet(cfg.trunk)
     model = model.train().to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    probe = PooledProbe.for_model(model).train() if cfg.probe_weight else None
+
+    def params() -> list[torch.nn.Parameter]:
+        return list(model.parameters()) + (list(probe.parameters()) if probe is not None else [])
+
+    opt = torch.optim.Adam(params(), lr=cfg.lr)
     total = per_epoch * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.final_lr_fraction))
@@ -136,7 +151,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     if resume and last.exists():
         model, payload = load_checkpoint(last, trunk=cfg.trunk)
         model.train().to(memory_format=torch.channels_last)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        if probe is not None:
+            probe.load_state_dict(payload["probe"])
+        opt = torch.optim.Adam(params(), lr=cfg.lr)
         # Scheduler first: its constructor rewrites the group's lr, which the optimizer's
         # saved state then puts back to the value the interrupted run would have used.
         sched = torch.optim.lr_scheduler.LambdaLR(
@@ -151,8 +168,11 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     def save(epoch: int, step: int, epoch_losses: list, elapsed: float) -> None:
         save_checkpoint(last, model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         epoch=epoch, step=step, history=history, elapsed_s=elapsed,
-                        epoch_losses=epoch_losses,
+                        epoch_losses=epoch_losses, **probe_state(),
                         reference_bone_mm=bone_mm, pretrain_config=json.loads(json.dumps(asdict(cfg))))
+
+    def probe_state() -> dict:
+        return {"probe": probe.state_dict()} if probe is not None else {}
 
     out.mkdir(parents=True, exist_ok=True)
     epoch_losses = {start_epoch: partial}  # the losses of an interrupted epoch come back with it
@@ -163,22 +183,29 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         if cfg.augment:
             x, uv, joints = augment_batch(x, uv, joints, g, cfg.augmentation)
         targets = make_targets(joints, uv)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with trunk_features(model) as features, torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             pred = model(x.contiguous(memory_format=torch.channels_last))
-        terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets)
+            probed = probe(features[0]) if probe is not None else None
+        terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets,
+                            cfg.loss_weights)
+        total, logged = terms.total, list(terms)
+        if probed is not None:
+            p_loss = probe_loss(probed, targets.location)
+            total, logged = total + cfg.probe_weight * p_loss, logged + [p_loss]
         opt.zero_grad(set_to_none=True)
-        terms.total.backward()
+        total.backward()
         opt.step()
         sched.step()
         losses = epoch_losses.setdefault(epoch, [])
-        losses.append([float(t.detach()) for t in terms])
+        losses.append([float(t.detach()) for t in logged])
         return {"loss": f"{np.mean([l[0] for l in losses[-50:]]):.3f}"}
 
     def end_epoch(epoch: int, seconds: float) -> None:
         losses = epoch_losses.pop(epoch, [])
-        mean = np.mean(losses, 0) if losses else np.full(4, np.nan)
+        mean = np.mean(losses, 0) if losses else np.full(5 if probe else 4, np.nan)
         history.append({"epoch": epoch + 1, "loss": float(mean[0]), "heatmap": float(mean[1]),
                         "delta": float(mean[2]), "location": float(mean[3]),
+                        **({"probe": float(mean[4])} if probe else {}),
                         "seconds": seconds, "lr": sched.get_last_lr()[0]})
 
     def save_state(epoch: int, step: int, elapsed: float) -> None:
@@ -194,7 +221,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     if not stopped:
         final = out / f"detnet_{cfg.trunk}.pt"
         save_checkpoint(final, model, reference_bone_mm=bone_mm, history=history,
-                        pretrain_config=summary["config"], train_seconds=elapsed)
+                        pretrain_config=summary["config"], train_seconds=elapsed, **probe_state())
         summary["checkpoint"] = str(final)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if history:

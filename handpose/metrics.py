@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handpose.geometry import bone_length, fuse, scale_to_bone, wrist_align
+from handpose.geometry import bone_length, fuse, kabsch, rotation_angle, scale_to_bone, wrist_align
 
 AUC_RANGE_MM = (20.0, 50.0)
 
@@ -30,6 +30,23 @@ def joint_errors(pred: np.ndarray, gt: np.ndarray, scale_align: bool = True) -> 
     """Per-joint Euclidean error, root-relative. (..., 21, 3) x2 -> (..., 21) mm."""
     gt = wrist_align(np.asarray(gt, dtype=np.float64))
     return np.linalg.norm(align_prediction(pred, gt, scale_align) - gt, axis=-1)
+
+
+def orientation_split(pred: np.ndarray, gt: np.ndarray, scale_align: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Split a prediction's error into the hand's orientation and its articulation.
+
+    pred: (..., 21, 3) any unit; gt: (..., 21, 3) mm. The prediction is aligned as for
+    `joint_errors`, then the rotation about the wrist that best maps it onto the ground truth
+    (Kabsch, uncentred: Mono-M is root-relative) is fitted per hand. Returns (orientation
+    (...) degrees: that rotation's angle, articulation (..., 21) mm: the per-joint error left
+    after applying it). A rotated copy of the truth has articulation 0.
+    """
+    gt = wrist_align(np.asarray(gt, dtype=np.float64))
+    p = align_prediction(pred, gt, scale_align)
+    r = kabsch(p, gt, center=False)
+    rotated = p @ np.swapaxes(r, -1, -2)
+    return rotation_angle(r), np.linalg.norm(rotated - gt, axis=-1)
 
 
 def mono_m(pred1: np.ndarray, pred2: np.ndarray, gt1: np.ndarray, gt2: np.ndarray,
