@@ -170,9 +170,9 @@ def train_lever(a: argparse.Namespace, name: str) -> bool:
     lever = LEVERS[name]
     cfg = lever_config(a, name, lever)
     if lever.occluded and not (Path(cfg.data[0]) / "train" / "annotations.npz").exists():
-        n = round(a.steps * a.batch_size / 0.95) + 20
-        print(f"skip {name}: {cfg.data[0]} missing; make it with\n  .venv/bin/python -m adapter.data synth "
-              f"--domain source --count {n} --seed 0 --object-prob 1 --out {cfg.data[0]}")
+        print(f"skip {name}: {cfg.data[0]} missing; render the first {cfg.limit} train crops of {a.source} "
+              f"again with --object-prob 1 (python -m adapter.data synth with its --seed and --test-frac, a "
+              f"--count that gives >= {cfg.limit} train crops, --out {cfg.data[0]})")
         return False
     work, crops = Path(cfg.out), None
     points = list(range(a.every, a.steps + 1, a.every))
@@ -185,6 +185,8 @@ def train_lever(a: argparse.Namespace, name: str) -> bool:
         crops = crops or load_crops(cfg.data, cfg.split, cfg.limit)
         nxt = min(p for p in points if p > done)
         pretrain(replace(cfg, stop_after=0 if nxt == a.steps else nxt - done), resume=True, crops=crops)
+        if position(work / "last.pt", a.steps) != nxt:  # stopped by a signal: end here, resumable
+            raise SystemExit(130)
 
 
 def score_lever(a: argparse.Namespace, name: str, sets: dict[str, EvalSet], record: dict, save) -> None:
