@@ -184,6 +184,16 @@ def read_at_cells(location: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     return _gather(location, cells[..., 1] * s + cells[..., 0])
 
 
+def read_weighted(heatmaps: torch.Tensor, location: torch.Tensor) -> torch.Tensor:
+    """Each joint's location maps averaged over the map, weighted by its heatmap (a soft
+    read-out a wrong argmax cannot throw off by whole cells; a diagnosis's, not DetNet's).
+
+    heatmaps (B, J, S, S) >= 0, location (B, J, 3, S, S) -> joints (B, J, 3).
+    """
+    w = heatmaps / heatmaps.sum((-2, -1), keepdim=True).clamp(min=1e-12)
+    return (location * w[:, :, None]).sum((-2, -1))
+
+
 def _gather(location: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """location (B, J, 3, S, S) at flat cell indices (B, J) -> (B, J, 3)."""
     b, j, _, s, _ = location.shape

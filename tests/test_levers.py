@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from adapter.detnet import build_detnet, read_at_cells, read_joints
+from adapter.detnet import build_detnet, read_at_cells, read_joints, read_weighted
 from adapter.probe import PooledProbe, probe_loss, trunk_features
 from handpose.geometry import axis_angle_to_matrix
 from handpose.metrics import joint_errors, orientation_split
@@ -62,6 +62,15 @@ def test_read_at_cells_reads_the_given_cell_and_matches_the_argmax_read_out():
     np.testing.assert_array_equal(read_at_cells(location, cells).numpy(), location[:, :, :, 7, 5].numpy())
     outside = torch.tensor([[-3, 40]]).expand(b, j, 2)  # joints off the crop: clamped to the border
     np.testing.assert_array_equal(read_at_cells(location, outside).numpy(), location[:, :, :, 31, 0].numpy())
+
+
+def test_read_weighted_is_the_heatmap_weighted_mean_of_the_maps():
+    location = torch.randn(2, 21, 3, 32, 32)
+    one_hot = torch.zeros(2, 21, 32, 32)
+    one_hot[:, :, 7, 5] = 0.8
+    np.testing.assert_allclose(read_weighted(one_hot, location).numpy(), location[:, :, :, 7, 5].numpy(), atol=1e-6)
+    flat = torch.full((2, 21, 32, 32), 0.3)
+    np.testing.assert_allclose(read_weighted(flat, location).numpy(), location.mean((-2, -1)).numpy(), atol=1e-5)
 
 
 def test_probe_shapes_and_the_trunk_hook():

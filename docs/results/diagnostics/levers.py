@@ -8,16 +8,18 @@ curve it is scored on fixed subsets of the source and headset test splits.
     .venv/bin/python docs/results/diagnostics/levers.py --report         # the tables and the plot only
 
 Levers: `baseline` (the shipped recipe), `location_x3` (location-loss weight 30, not 10),
+`heatmap_x3` (heatmap-loss weight 300, not 100),
 `grayscale` (every source crop to luminance: --aug-grayscale-p 1, not 0.4), `probe`
 (adapter.probe's pooled-features joint regression trained on the same trunk, weight 10; its
 joints are scored beside the maps'), `occlusion` (the same first source crops rendered with
 --object-prob 1, not 0.15: the same hands, poses and cameras, more occluders; made by the
 `synth` command printed when missing). Scores at each point, per test subset: Mono (mean
 per-joint error, mm, root-relative, scale-aligned as handpose.metrics does) with the location
-maps read at the heatmap's argmax (DetNet's read-out) and at the true joint's cell, each
-split into orientation (median angle of the best rotation about the wrist, degrees) and
-articulation (mean error left after it, mm; handpose.metrics.orientation_split), and the
-share of visible joints whose heatmap peak is within one cell of the truth.
+maps read at the heatmap's argmax (DetNet's read-out), averaged weighted by the heatmap
+(adapter.detnet.read_weighted) and at the true joint's cell, each split into orientation (median angle of the best rotation about the wrist, degrees) and
+articulation (mean error left after it, mm; handpose.metrics.orientation_split), and for
+the visible joints the share whose heatmap peak is within one cell of the truth and the
+median peak distance (cells, Chebyshev).
 
 Two stages (`--stage train | score`, both by default): training needs only the source crops
 and keeps a copy of each lever's resumable state at every scoring point
@@ -44,7 +46,7 @@ import torch
 
 from adapter.augment import AugmentConfig
 from adapter.checkpoint import load_checkpoint
-from adapter.detnet import read_at_cells
+from adapter.detnet import read_at_cells, read_weighted
 from adapter.pretrain import CropSet, PretrainConfig, load_crops, pretrain
 from adapter.probe import PooledProbe, trunk_features
 from handpose.crop import crop_to_heatmap
@@ -69,6 +71,7 @@ LEVERS = {
     "location_x3": Lever("location-loss weight 30 (x3)", {"loss_location": 30.0}),
     "grayscale": Lever("every source crop to luminance (--aug-grayscale-p 1; baseline 0.4)",
                        {"augmentation": AugmentConfig(grayscale_p=1.0)}),
+    "heatmap_x3": Lever("heatmap-loss weight 300 (x3)", {"loss_heatmap": 300.0}),
     "probe": Lever("+ pooled-features joint regression probe on the trunk (adapter.probe), weight 10",
                    {"probe_weight": 10.0}),
     "occlusion": Lever("the same crops rendered with --object-prob 1 (baseline 0.15)", occluded=True),
@@ -113,7 +116,7 @@ def reading_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
 def score(model: torch.nn.Module, probe: PooledProbe | None, es: EvalSet, batch: int = 64) -> dict:
     """Every score of one model on one EvalSet (see the module docstring)."""
     model.eval()
-    argmax, true_cell, probed, peaks = [], [], [], []
+    argmax, true_cell, weighted, probed, peaks = [], [], [], [], []
     cells = torch.from_numpy(np.round(crop_to_heatmap(es.crops.uv.numpy())).astype(np.int64))
     for start in range(0, len(es.crops), batch):
         index = torch.arange(start, min(start + batch, len(es.crops)))
@@ -122,14 +125,17 @@ def score(model: torch.nn.Module, probe: PooledProbe | None, es: EvalSet, batch:
             out = model(x)
         argmax.append(out.joints)
         true_cell.append(read_at_cells(out.location, cells[index]))
+        weighted.append(read_weighted(out.heatmaps, out.location))
         peaks.append(out.peaks)
         if probe is not None:
             probed.append(probe.eval()(features[0]))
     gt = es.crops.joints.double().numpy()
-    near = (torch.cat(peaks) - cells).abs().amax(-1).numpy() <= 1
+    distance = (torch.cat(peaks) - cells).abs().amax(-1).numpy()  # cells, Chebyshev
     result = {"argmax": reading_scores(torch.cat(argmax).double().numpy(), gt),
               "true_cell": reading_scores(torch.cat(true_cell).double().numpy(), gt),
-              "peak_within_1_cell_visible": float(near[es.visible].mean())}
+              "heatmap_weighted": reading_scores(torch.cat(weighted).double().numpy(), gt),
+              "peak_within_1_cell_visible": float((distance <= 1)[es.visible].mean()),
+              "peak_distance_cells_median_visible": float(np.median(distance[es.visible]))}
     if probe is not None:
         result["probe"] = reading_scores(torch.cat(probed).double().numpy(), gt)
     return result
@@ -189,13 +195,18 @@ def train_lever(a: argparse.Namespace, name: str) -> bool:
             raise SystemExit(130)
 
 
+def complete(point: dict) -> bool:
+    """Whether a recorded point has every reading `score` gives now (older records lack some)."""
+    return all("heatmap_weighted" in v for v in point.values() if isinstance(v, dict))
+
+
 def score_lever(a: argparse.Namespace, name: str, sets: dict[str, EvalSet], record: dict, save) -> None:
     """Score every snapshot of one lever the record does not hold yet; saves after each."""
     lever = LEVERS[name]
     cfg = lever_config(a, name, lever)
     entry = record["levers"].setdefault(name, {"what": lever.what, "config": json.loads(json.dumps(asdict(cfg))),
                                                 "points": []})
-    scored = {p["step"] for p in entry["points"]}
+    scored = {p["step"] for p in entry["points"] if complete(p)}
     for step in range(a.every, a.steps + 1, a.every):
         if step in scored or not snapshot(Path(cfg.out), step).exists():
             continue
@@ -208,7 +219,8 @@ def score_lever(a: argparse.Namespace, name: str, sets: dict[str, EvalSet], reco
         point = {"step": step, "samples": step * a.batch_size, "load": load(),
                  **{k: score(model, probe, es) for k, es in sets.items()},
                  "score_s": time.perf_counter() - t0, "train_s": float(payload["elapsed_s"])}
-        entry["points"] = sorted(entry["points"] + [point], key=lambda p: p["step"])
+        entry["points"] = sorted([p for p in entry["points"] if p["step"] != step] + [point],
+                                 key=lambda p: p["step"])
         save()
         print(f"{name} step {step}: " + ", ".join(f"{k} Mono {point[k]['argmax']['mono_mm']:.1f} (true cell "
                                                   f"{point[k]['true_cell']['mono_mm']:.1f}) mm" for k in sets),
@@ -219,11 +231,13 @@ def report(record: dict, out: Path) -> str:
     """The tables (markdown) and the learning-curve plot of a record."""
     sets = list(record["mean_pose_mm"])
     lines = [f"Start ({record['init']}, step 0) and each lever at each point; per test subset: Mono with the "
-             "location maps read at the argmax / at the true cell (mm), orientation (median °) and articulation "
-             "(mm) of each reading, peak within one cell (visible joints). Mean-pose floor: " +
+             "location maps read at the argmax / heatmap-weighted / at the true cell (mm), orientation (median °) "
+             "and articulation (mm) of the argmax and true-cell readings, visible joints' peaks within one cell "
+             "(median distance in cells). Mean-pose floor: " +
              ", ".join(f"{s} {v:.1f} mm" for s, v in record["mean_pose_mm"].items()) + ".", ""]
     head = "| lever | samples | " + " | ".join(
-        f"{s} Mono argmax / true cell | {s} orient. ° argmax / true | {s} artic. mm argmax / true | {s} peak ≤1"
+        f"{s} Mono argmax / weighted / true cell | {s} orient. ° argmax / true | {s} artic. mm argmax / true | "
+        f"{s} peak ≤1 (median)"
         for s in sets) + " |"
     lines += [head, "|" + " --- |" * (2 + 4 * len(sets))]
 
@@ -231,10 +245,12 @@ def report(record: dict, out: Path) -> str:
         cells = []
         for s in sets:
             r = p[s]
-            cells += [f"{r['argmax']['mono_mm']:.1f} / {r['true_cell']['mono_mm']:.1f}",
+            w = r.get("heatmap_weighted", {}).get("mono_mm", float("nan"))
+            cells += [f"{r['argmax']['mono_mm']:.1f} / {w:.1f} / {r['true_cell']['mono_mm']:.1f}",
                       f"{r['argmax']['orientation_deg']:.1f} / {r['true_cell']['orientation_deg']:.1f}",
                       f"{r['argmax']['articulation_mm']:.1f} / {r['true_cell']['articulation_mm']:.1f}",
-                      f"{100 * r['peak_within_1_cell_visible']:.0f} %"]
+                      f"{100 * r['peak_within_1_cell_visible']:.0f} % "
+                      f"({r.get('peak_distance_cells_median_visible', float('nan')):.0f})"]
         return f"| {name} | {p['samples']} | " + " | ".join(cells) + " |"
 
     lines.append(row("start", record["start"]))
@@ -340,6 +356,10 @@ def main(argv: list[str] | None = None) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(record, indent=1) + "\n")
 
+    if not complete(record["start"]):
+        model, _ = load_checkpoint(a.init)
+        record["start"] = {"step": 0, "samples": 0, "load": load(), **{k: score(model, None, es)
+                                                                      for k, es in sets.items()}}
     save()
     for name in a.levers:
         score_lever(a, name, sets, record, save)
