@@ -47,6 +47,7 @@ import torch
 from adapter.augment import AugmentConfig
 from adapter.checkpoint import load_checkpoint
 from adapter.detnet import read_at_cells, read_weighted
+from adapter.loss import gaussian_heatmaps
 from adapter.pretrain import CropSet, PretrainConfig, load_crops, pretrain
 from adapter.probe import PooledProbe, trunk_features
 from handpose.crop import crop_to_heatmap
@@ -116,7 +117,7 @@ def reading_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
 def score(model: torch.nn.Module, probe: PooledProbe | None, es: EvalSet, batch: int = 64) -> dict:
     """Every score of one model on one EvalSet (see the module docstring)."""
     model.eval()
-    argmax, true_cell, weighted, probed, peaks = [], [], [], [], []
+    argmax, true_cell, weighted, probed, peaks, fit = [], [], [], [], [], []
     cells = torch.from_numpy(np.round(crop_to_heatmap(es.crops.uv.numpy())).astype(np.int64))
     for start in range(0, len(es.crops), batch):
         index = torch.arange(start, min(start + batch, len(es.crops)))
@@ -127,6 +128,9 @@ def score(model: torch.nn.Module, probe: PooledProbe | None, es: EvalSet, batch:
         true_cell.append(read_at_cells(out.location, cells[index]))
         weighted.append(read_weighted(out.heatmaps, out.location))
         peaks.append(out.peaks)
+        target = gaussian_heatmaps(es.crops.uv[index])
+        fit.append(torch.stack([((out.heatmaps - target) ** 2).mean((0, 2, 3)).sum() * len(index),
+                                (target ** 2).mean((0, 2, 3)).sum() * len(index)]))
         if probe is not None:
             probed.append(probe.eval()(features[0]))
     gt = es.crops.joints.double().numpy()
@@ -135,7 +139,10 @@ def score(model: torch.nn.Module, probe: PooledProbe | None, es: EvalSet, batch:
               "true_cell": reading_scores(torch.cat(true_cell).double().numpy(), gt),
               "heatmap_weighted": reading_scores(torch.cat(weighted).double().numpy(), gt),
               "peak_within_1_cell_visible": float((distance <= 1)[es.visible].mean()),
-              "peak_distance_cells_median_visible": float(np.median(distance[es.visible]))}
+              "peak_distance_cells_median_visible": float(np.median(distance[es.visible])),
+              # the loss's heatmap term (without its weight) against that of an all-zero heatmap
+              "heatmap_term": float(0.5 * torch.stack(fit).sum(0)[0] / len(es.crops)),
+              "heatmap_term_all_zero": float(0.5 * torch.stack(fit).sum(0)[1] / len(es.crops))}
     if probe is not None:
         result["probe"] = reading_scores(torch.cat(probed).double().numpy(), gt)
     return result
