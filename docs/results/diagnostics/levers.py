@@ -19,7 +19,8 @@ maps read at the heatmap's argmax (DetNet's read-out), averaged weighted by the 
 (adapter.detnet.read_weighted) and at the true joint's cell, each split into orientation (median angle of the best rotation about the wrist, degrees) and
 articulation (mean error left after it, mm; handpose.metrics.orientation_split), and for
 the visible joints the share whose heatmap peak is within one cell of the truth and the
-median peak distance (cells, Chebyshev).
+median peak distance (cells, Chebyshev); and the loss's heatmap term beside an all-zero
+heatmap's (how far the heatmaps are from the trivial solution).
 
 Two stages (`--stage train | score`, both by default): training needs only the source crops
 and keeps a copy of each lever's resumable state at every scoring point
@@ -204,7 +205,7 @@ def train_lever(a: argparse.Namespace, name: str) -> bool:
 
 def complete(point: dict) -> bool:
     """Whether a recorded point has every reading `score` gives now (older records lack some)."""
-    return all("heatmap_weighted" in v for v in point.values() if isinstance(v, dict))
+    return all("heatmap_term" in v for v in point.values() if isinstance(v, dict))
 
 
 def score_lever(a: argparse.Namespace, name: str, sets: dict[str, EvalSet], record: dict, save) -> None:
@@ -298,6 +299,9 @@ def _plot(record: dict, sets: list[str], path: Path) -> None:
                 if name == "probe" and reading == "argmax":
                     ax.plot([p["samples"] for p in entry["points"]], [p[s]["probe"][key] for p in entry["points"]],
                             "x--", label="probe's own joints", ms=4, color=f"C{c}")
+            start = record["start"][s][reading][key]
+            shown = [v for line in ax.get_lines() for v in line.get_ydata() if v <= 1.5 * start]
+            ax.set_ylim(0.95 * min(shown), 1.05 * max(shown))  # a collapsed lever runs off the top
             ax.set_title(f"{s}: {title}", fontsize=9)
             ax.set_xlabel("samples seen", fontsize=8)
             ax.tick_params(labelsize=7)
