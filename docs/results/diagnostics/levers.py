@@ -12,22 +12,24 @@ Levers: `baseline` (the shipped recipe), `location_x3` (location-loss weight 30,
 `grayscale` (every source crop to luminance: --aug-grayscale-p 1, not 0.4), `probe`
 (adapter.probe's pooled-features joint regression trained on the same trunk, weight 10; its
 joints are scored beside the maps'), `occlusion` (the same first source crops rendered with
---object-prob 1, not 0.15: the same hands, poses and cameras, more occluders; made by the
-`synth` command printed when missing). Scores at each point, per test subset: Mono (mean
+--object-prob 1, not 0.15: the same hands, poses and cameras, more occluders; when missing
+the runner says how to render them). Scores at each point, per test subset: Mono (mean
 per-joint error, mm, root-relative, scale-aligned as handpose.metrics does) with the location
 maps read at the heatmap's argmax (DetNet's read-out), averaged weighted by the heatmap
-(adapter.detnet.read_weighted) and at the true joint's cell, each split into orientation (median angle of the best rotation about the wrist, degrees) and
-articulation (mean error left after it, mm; handpose.metrics.orientation_split), and for
-the visible joints the share whose heatmap peak is within one cell of the truth and the
-median peak distance (cells, Chebyshev); and the loss's heatmap term beside an all-zero
-heatmap's (how far the heatmaps are from the trivial solution).
+(adapter.detnet.read_weighted) and at the true joint's cell, each split into orientation
+(median angle of the best rotation about the wrist, degrees) and articulation (mean error
+left after it, mm; handpose.metrics.orientation_split); for the visible joints the share
+whose heatmap peak is within one cell of the truth and the median peak distance (cells,
+Chebyshev); and the loss's heatmap term beside an all-zero heatmap's (how far the heatmaps
+are from the trivial solution).
 
 Two stages (`--stage train | score`, both by default): training needs only the source crops
 and keeps a copy of each lever's resumable state at every scoring point
 (runs/levers/<lever>/step_NNNNN.pt; a cut-off run continues from runs/levers/<lever>/last.pt);
 scoring fills docs/results/levers.json one point at a time (saved after each), then writes
-docs/results/levers_tables.md and docs/results/levers.png (`--report`: only those two). A thin caller of
-adapter.pretrain.pretrain: each lever is a PretrainConfig change; nothing is replaced.
+docs/results/levers_tables.md and docs/results/levers.png (`--report`: only those two).
+A thin caller of adapter.pretrain.pretrain: each lever is a PretrainConfig change; nothing
+is replaced.
 """
 
 from __future__ import annotations
@@ -168,9 +170,12 @@ def position(state: Path, per_epoch: int) -> int:
 
 
 def lever_config(a: argparse.Namespace, name: str, lever: Lever) -> PretrainConfig:
-    return replace(PretrainConfig(data=(a.occlusion_data if lever.occluded else a.source,), out=str(a.work / name), epochs=1,
-                                  batch_size=a.batch_size, lr=a.lr, warmup_steps=a.warmup, bf16=False,
-                                  seed=a.seed, threads=a.threads, init=a.init, limit=a.steps * a.batch_size),
+    """The lever's PretrainConfig: one epoch over the first steps x batch crops, fp32 (this CPU
+    emulates bf16), then the lever's changes."""
+    data = a.occlusion_data if lever.occluded else a.source
+    return replace(PretrainConfig(data=(data,), out=str(a.work / name), epochs=1, batch_size=a.batch_size, lr=a.lr,
+                                  warmup_steps=a.warmup, bf16=False, seed=a.seed, threads=a.threads, init=a.init,
+                                  limit=a.steps * a.batch_size),
                    **lever.changes)
 
 
@@ -266,7 +271,8 @@ def report(record: dict, out: Path) -> str:
         lines += [row(name, p) for p in entry["points"]]
     probes = [(p, entry) for name, entry in record["levers"].items() for p in entry["points"] if "probe" in p[sets[0]]]
     if probes:
-        lines += ["", "The probe's own joints (pooled-features regression) beside the location maps of the same run:", "",
+        lines += ["", "The probe's own joints (pooled-features regression) beside the location maps of the same "
+                  "run:", "",
                   "| samples | " + " | ".join(f"{s} probe Mono / orient. ° / artic. mm" for s in sets) + " |",
                   "|" + " --- |" * (1 + len(sets))]
         for p, _ in probes:
