@@ -13,6 +13,7 @@ import sys
 COMMANDS = {
     "demo": ("adapter.demo", "DetNet on a real stereo pair, per-view and fused joints"),
     "pretrain": ("adapter.pretrain", "single-view supervised pre-training of DetNet"),
+    "distill": ("adapter.distill", "fine-tune DetNet on real crops labelled by MediaPipe Hands (2D + fused 3D)"),
     "adapt": ("adapter.adapt", "S2DHand: adapt a pre-trained DetNet to one camera pair, no labels"),
     "experiments": ("adapter.experiments", "the paper's tables on the synthetic headsets, resumable"),
     "study": ("adapter.study", "Fig. 6 / Fig. 7: initial R against N, pseudo-label error with and without RGR"),

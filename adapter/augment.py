@@ -6,10 +6,15 @@ the camera's z axis by the same in-plane angle (exact for a crop on the optical 
 small-angle approximation off it, as in the reference pipelines). Zoom and shift leave the
 root-relative, scale-free 3D targets unchanged. Photometric: contrast, brightness, per-channel
 gain (colour cast), grayscale (headset cameras are monochrome), blur and sensor noise.
+Colour-camera extras aimed at the synthetic-to-real gap (issue 20, 3(b); off by default, and
+then they draw nothing, so the default stream is the same as before they existed): white
+balance (a colour-temperature tilt, red against blue), exposure (a gamma curve) and JPEG
+compression (OpenCV, per crop, after the noise, as a camera encodes).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +36,10 @@ class AugmentConfig:
     grayscale_p: float = setting(0.4, "probability of a grayscale crop")
     blur_p: float = setting(0.3, "probability of a blur")
     noise_max: float = setting(0.04, "largest sensor-noise standard deviation")
+    white_balance: float = setting(0.0, "colour-temperature tilt, ± fraction: red x (1 + t), blue x (1 - t) (0: off)")
+    gamma: tuple[float, float] = setting((1.0, 1.0), "exposure curve x -> x^gamma, log-uniform range (1 1: off)")
+    jpeg_p: float = setting(0.0, "probability of a JPEG round trip (0: off)")
+    jpeg_quality: tuple[int, int] = setting((30, 90), "JPEG quality range")
 
 
 def _uniform(g: torch.Generator, n: int, lo: float, hi: float) -> torch.Tensor:
@@ -77,6 +86,14 @@ def augment_batch(images: torch.Tensor, uv: torch.Tensor, joints: torch.Tensor,
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
     x = (x - mean) * contrast + mean
     x = x * gain + _uniform(g, b, -cfg.brightness, cfg.brightness)[:, None, None, None]
+    if cfg.white_balance > 0:
+        t = _uniform(g, b, -cfg.white_balance, cfg.white_balance)
+        t = torch.where(gray, torch.zeros_like(t), t)
+        tilt = torch.stack([1.0 + t, torch.ones_like(t), 1.0 - t], 1)[:, :, None, None]
+        x = x * tilt.to(x.dtype)
+    if cfg.gamma[0] != 1.0 or cfg.gamma[1] != 1.0:
+        lo, hi = math.log(cfg.gamma[0]), math.log(cfg.gamma[1])
+        x = x.clamp(0.0, 1.0) ** torch.exp(_uniform(g, b, lo, hi))[:, None, None, None].to(x.dtype)
     blur = torch.rand(b, generator=g) < cfg.blur_p
     if blur.any():
         k = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0])
@@ -85,7 +102,28 @@ def augment_batch(images: torch.Tensor, uv: torch.Tensor, joints: torch.Tensor,
         x = torch.where(blur[:, None, None, None], blurred, x)
     sigma = _uniform(g, b, 0.0, cfg.noise_max)[:, None, None, None]
     x = x + sigma * torch.randn(x.shape, generator=g, dtype=x.dtype)
-    return x.clamp(0.0, 1.0) - 0.5, uv_out, joints_out
+    x = x.clamp(0.0, 1.0)
+    if cfg.jpeg_p > 0:
+        jpeg = torch.rand(b, generator=g) < cfg.jpeg_p
+        quality = torch.randint(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1, (b,), generator=g)
+        x = jpeg_round_trip(x, jpeg, quality)
+    return x - 0.5, uv_out, joints_out
+
+
+def jpeg_round_trip(x: torch.Tensor, which: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
+    """Encode and decode the crops `which` (B,) bool of x (B, 3, S, S) in [0, 1] as JPEG at
+    `quality` (B,) int (OpenCV, RGB kept); the others are returned unchanged."""
+    import cv2
+    import numpy as np
+
+    out = x.clone()
+    for i in torch.nonzero(which).flatten().tolist():
+        img = (x[i].detach().permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality[i])])
+        if ok:
+            back = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            out[i] = torch.from_numpy(back).permute(2, 0, 1).to(x.dtype) / 255.0
+    return out
 
 
 def batch_generator(seed: int, epoch: int, step: int) -> torch.Generator:

@@ -6,6 +6,11 @@ MediaPipe's 2D over the four calibrated cameras (adapter.data.real_pairs).
     python -m bench.bench_real adapt --pairs 0-2 1-3 2-3 --epochs 3 --batch-size 16
     # 2. the tables: shipped models, MediaPipe, and every adapted model found in runs/real
     python -m bench.bench_real
+    # distillation (issue 20, 3(c)): MediaPipe's predictions on frames 0-59 as labels, then
+    # the distilled model in the tables, held-out frames 60-99 beside all 100, and S2DHand on it
+    python -m adapter distill --labels-3d fused --out runs/real/distill_fused
+    python -m bench.bench_real adapt --model distill_fused --pairs 0-3 --epochs 2
+    python -m bench.bench_real
 
 CAVEAT, printed beside every table: the reference is MediaPipe's own 2D triangulated, so it
 flatters MediaPipe (its 2D errors are in the reference; its 3D is scored against a shape
@@ -14,6 +19,13 @@ not translations): the median wrist -> middle-MCP bone is set to 80 mm, which sc
 method's error alike. Adaptation and evaluation use the same 100 frames (the images there
 are): S2DHand is transductive by design and reads no label or reference; the crops are cut
 around MediaPipe's 2D boxes (a detector's output) for every method alike.
+
+A model distilled from MediaPipe (adapter.distill, runs/real/distill*/) is flattered by
+that reference as MediaPipe is, and more on the frames it was trained on: the tables give the
+held-out frames (not in the distillation's train_frames) beside the trained ones and all
+frames, and the real STB pair (independent labels) and a synthetic test split beside them.
+Adapted runs of the shipped models that are no longer under runs/real are carried from the
+previous bench/results/real.json (marked; all-frames figures only).
 
 Writes bench/results/real.json and docs/results/real_pairs.md.
 """
@@ -43,6 +55,12 @@ CAVEAT = ("Reference: MediaPipe's own 2D landmarks triangulated over the 4 calib
           "flatters MediaPipe (its 2D errors are built into the reference). Scale set by a median "
           "0->9 bone of 80 mm (not observable); same 100 frames for adaptation and evaluation "
           "(transductive, no label read).")
+DISTILL_CAVEAT = ("The distilled models learnt from MediaPipe's 2D (heatmaps) and 3D, and the reference "
+                  "is MediaPipe's 2D triangulated: they are flattered by it as MediaPipe is, most on "
+                  "the frames they were trained on; the held-out frames never entered training "
+                  "(neither images nor labels), STB below has independent labels.")
+TRAIN_FRAMES = (0, 60)  # the distillation's default block; the rest of frames 0-99 is held out
+SYNTH_TEST = Path("/work/main/data")  # headset test splits h1, h2 (or source/test), when generated
 
 
 def parse_pair(text: str) -> tuple[int, int]:
@@ -63,6 +81,25 @@ def run_dir(model: str, a: int, b: int) -> Path:
     return RUNS_DIR / f"{model}_{a}_{b}"
 
 
+def distilled_models() -> dict[str, Path]:
+    """Finished distillations under runs/real: folder name (distill_*) -> its checkpoint."""
+    return {d.name: d / "detnet_light.pt" for d in sorted(RUNS_DIR.glob("distill*"))
+            if (d / "detnet_light.pt").is_file() and (d / "distill.json").is_file()}
+
+
+def source_models() -> dict[str, Path]:
+    """Every model S2DHand may start from here: the shipped ones and the distilled ones."""
+    return {**{k: ROOT / v for k, v in SHIPPED.items()}, **distilled_models()}
+
+
+def method_name(model: str) -> str:
+    return f"shipped {model}" if model in SHIPPED else f"distilled {model.removeprefix('distill_')}"
+
+
+def adapted_name(model: str) -> str:
+    return f"adapted {model}" if model in SHIPPED else f"{method_name(model)} + adapted"
+
+
 # --------------------------------------------------------------------- adaptation
 
 
@@ -78,7 +115,10 @@ def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_siz
         if (out / "adapted.pt").is_file():
             print(f"pair {a}-{b}: {out / 'adapted.pt'} exists, kept")
             continue
-        cmd = [sys.executable, "-m", "adapter", "adapt", "--checkpoint", SHIPPED[model],
+        checkpoint = source_models().get(model)
+        if checkpoint is None:
+            raise SystemExit(f"no model {model!r}: one of {sorted(source_models())}")
+        cmd = [sys.executable, "-m", "adapter", "adapt", "--checkpoint", str(Path(checkpoint).relative_to(ROOT)),
                "--data", str(folder.relative_to(ROOT)), "--out", str(out.relative_to(ROOT)),
                "--epochs", str(epochs), "--batch-size", str(batch_size), "--no-bf16", "--resume"]
         print("+", " ".join(cmd), flush=True)
@@ -192,7 +232,7 @@ def _select(pred: dict, frames: np.ndarray) -> dict:
 def adapted_runs() -> dict[tuple[str, int, int], Path]:
     """Finished adaptation runs under runs/real: (source model, a, b) -> adapted.pt."""
     found = {}
-    for model in SHIPPED:
+    for model in source_models():
         for a, b in PAIRS:
             path = run_dir(model, a, b) / "adapted.pt"
             if path.is_file():
@@ -243,34 +283,111 @@ def markdown(report: dict) -> str:
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for key, rows in report["pairs"].items():
         for m, r in rows["methods"].items():
-            lines.append(f"| {key} | {rows['angle_deg']:.0f}° | {r['frames']} | {m} | {fmt(r['mono_m'])} | "
+            mark = " †" if r.get("carried") else ""
+            lines.append(f"| {key} | {rows['angle_deg']:.0f}° | {r['frames']} | {m}{mark} | {fmt(r['mono_m'])} | "
                          f"{fmt(r['dual_m_paper_r'])} | {fmt(r['dual_m_estimated_r'])} | "
                          f"{fmt(r.get('dual_m_learned_r'))} | {fmt(r['dual_m_calibrated_r'])} | "
                          f"{fmt(r['r_paper_error_deg'])}° | {fmt(r['r_estimated_error_deg'])}° | "
                          f"{fmt(r.get('r_learned_error_deg'))}{'°' if 'r_learned_error_deg' in r else ''} |")
     lines += ["", "## Mean over pairs", "", f"> {CAVEAT}", "",
-              "| method | pairs | Mono-M | Dual-M paper R | Dual-M est. R | Dual-M calib. R | R err paper | R err est. |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for m, r in report["mean"].items():
-        lines.append(f"| {m} | {r['pairs']} | {fmt(r['mono_m'])} | {fmt(r['dual_m_paper_r'])} | "
-                     f"{fmt(r['dual_m_estimated_r'])} | {fmt(r['dual_m_calibrated_r'])} | "
-                     f"{fmt(r['r_paper_error_deg'])}° | {fmt(r['r_estimated_error_deg'])}° |")
+              *_mean_table(report["mean"])]
+    if any(r.get("carried") for p in report["pairs"].values() for r in p["methods"].values()):
+        lines += ["", "† carried from the previous run's bench/results/real.json (its adapted.pt is no longer under "
+                  "runs/real): all-frames figures only."]
+    lines += _distill_markdown(report)
     if report["adaptation"]:
-        lines += ["", "## What S2DHand's adaptation gains (shipped cross-domain -> adapted, same pair, same frames)",
-                  "", f"> {CAVEAT}", "",
-                  "Minutes: the run's wall time on 2 cores shared with other work (load about 15), fp32.", "",
-                  "| pair | epochs x steps (batch) | minutes | Mono-M | Dual-M paper R | Dual-M learned R "
-                  "| R err initial -> learned |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += ["", "## What S2DHand's adaptation gains (starting model -> adapted, same pair, same frames)",
+                  "", f"> {CAVEAT}", "", f"> {DISTILL_CAVEAT}", "",
+                  "Minutes: the run's wall time on 2 cores shared with other work, fp32. Held-out: the frames outside "
+                  "the distillation's training block (the adaptation itself saw every frame's images, unlabeled, "
+                  "as S2DHand does). † carried from the previous run.", "",
+                  "| pair (start) | epochs x steps (batch) | minutes | Mono-M | Dual-M paper R | Dual-M learned R "
+                  "| R err initial -> learned | held-out Mono-M | held-out Dual-M paper R |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for key, g in report["adaptation"].items():
-            lines.append(f"| {key} | {g['epochs']} x {g['steps_per_epoch']} ({g['batch_size']}) | "
+            held = (f"{g['held_out_mono_m_before']:.1f} -> {g['held_out_mono_m_after']:.1f} | "
+                    f"{g['held_out_dual_m_before']:.1f} -> {g['held_out_dual_m_after']:.1f}"
+                    if "held_out_mono_m_before" in g else "- | -")
+            lines.append(f"| {key}{' †' if g.get('carried') else ''} | {g['epochs']} x {g['steps_per_epoch']} "
+                         f"({g['batch_size']}) | "
                          f"{g['minutes']:.1f} | {g['mono_m_before']:.1f} -> {g['mono_m_after']:.1f} | "
                          f"{g['dual_m_before']:.1f} -> {g['dual_m_paper_r_after']:.1f} | "
                          f"{g['dual_m_before']:.1f} -> {fmt(g['dual_m_learned_r_after'])} | "
-                         f"{g['r_error_before_deg']:.1f}° -> {fmt(g['r_error_learned_deg'])}° |")
+                         f"{g['r_error_before_deg']:.1f}° -> {fmt(g['r_error_learned_deg'])}° | {held} |")
     lines += ["", "## Commands", "", "```", *report["commands"], "```", "",
               f"Machine: {report['machine']['cpu']}, {report['machine']['cores']} cores shared with other work "
-              f"(load {report['machine']['load_1min']} at the start).", ""]
+              f"(load {report['machine']['load_1min']} at the start, {report['machine_end']['load_1min']} at the end; "
+              f"{report['machine']['date']}).", ""]
     return "\n".join(lines)
+
+
+def _mean_table(means: dict) -> list[str]:
+    lines = ["| method | pairs | Mono-M | Dual-M paper R | Dual-M est. R | Dual-M calib. R | R err paper | R err est. |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for m, r in means.items():
+        lines.append(f"| {m} | {r['pairs']} | {fmt(r['mono_m'])} | {fmt(r['dual_m_paper_r'])} | "
+                     f"{fmt(r['dual_m_estimated_r'])} | {fmt(r['dual_m_calibrated_r'])} | "
+                     f"{fmt(r['r_paper_error_deg'])}° | {fmt(r['r_estimated_error_deg'])}° |")
+    return lines
+
+
+def _distill_markdown(report: dict) -> list[str]:
+    """The distillation section: labels per loss term, the runs, held-out / trained frames,
+    STB, synthetic."""
+    first, end = report["train_frames"]
+    n = report["frames_in_subsets"]
+    lines = ["", "## Distillation: MediaPipe Hands as a teacher on the unlabeled real crops (issue 20, 3(c))", "",
+             f"> {CAVEAT}", "", f"> **{DISTILL_CAVEAT}**", "",
+             "`python -m adapter distill` (adapter/distill.py) fine-tunes a model on the real crops of frames "
+             f"{first}-{end - 1} ({n['trained']} frames with images; held out: the other {n['held_out']} "
+             "with images, never opened by it), with adapter.pretrain's loop and loss, fp32. Which label feeds "
+             "which term of the DetNet loss:", "",
+             "- heatmap term (weight 100): Gaussians at MediaPipe's 2D image landmarks in the crop;",
+             "- delta (bone directions, 1) and location (root-relative / 0->9 bone, 10) terms: the 3D label, "
+             "'world' = MediaPipe's world landmarks of that camera alone, or 'fused' = S2DHand's merging "
+             "without calibration: the other cameras' world landmarks rotated into this camera by R from "
+             "`handpose.rotation.estimate_rotation` on MediaPipe's own 2D + 3D of the training frames "
+             "(intrinsics, no extrinsics), scaled to this view's 0->9 bone and averaged per joint (a plain mean: "
+             "MediaPipe gives no per-joint confidence to attend on). The row 'MediaPipe (fused 4 views)' is "
+             "that label itself, scored as a prediction.", "",
+             "The crops are cut around MediaPipe's 2D (the detector boxes every method here gets); no "
+             "calibration and no reference make a label.", ""]
+    recs = report["distillations"]
+    if recs:
+        lines += ["| model | 3D label | R | cameras | crops | epochs x steps (batch) | lr | aug extras | minutes "
+                  "| loss epoch 1 -> last |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for k, r in recs.items():
+            c, h = r["config"], r["history"]
+            extras = [f"{a}={v}" for a, v in c["augmentation"].items() if a in _COLOUR_AUG and v != _COLOUR_AUG[a]]
+            lines.append(f"| {k} | {c['labels_3d']} | {c['rotation'] if c['labels_3d'] == 'fused' else '-'} | "
+                         f"{' '.join(map(str, c['cams']))} | {r['crops']} | {c['epochs']} x "
+                         f"{r['crops'] // c['batch_size']} ({c['batch_size']}) | {c['lr']:g} | "
+                         f"{', '.join(extras) or 'none'} | {r['train_seconds'] / 60:.1f} | "
+                         f"{h[0]['loss']:.2f} -> {h[-1]['loss']:.2f} |")
+    lines += ["", f"### Mean over pairs, held-out frames ({n['held_out']} frames outside {first}-{end - 1})", "",
+              f"> {CAVEAT}", "", f"> **{DISTILL_CAVEAT}**", "", *_mean_table(report["mean_held_out"]),
+              "", f"### Mean over pairs, the distillation's training frames {first}-{end - 1} (transductive)", "",
+              f"> {CAVEAT}", "", f"> **{DISTILL_CAVEAT}**", "", *_mean_table(report["mean_trained"])]
+    lines += ["", "### The real STB pair (assets/stb frame 0, independent labels: STB's own 3D)", "",
+              "One stereo pair (a left hand, mirrored for the network), boxes from STB's labels, the demo's crops; "
+              "mean joint error per view and fused with R = I (rectified pair), mm. Two crops only: differences of "
+              "a few mm are noise.", "", "| model | left | right | fused |", "| --- | --- | --- | --- |"]
+    for m, r in report["stb"].items():
+        lines.append(f"| {m} | {r['left']:.1f} | {r['right']:.1f} | {r['fused']:.1f} |")
+    if report["synthetic"]:
+        lines += ["", "### Synthetic test split (does real-image distillation cost synthetic accuracy?)", "",
+                  f"Mono (mean joint error, mm, scale-aligned) on the first {report['synthetic_limit']} crops of each "
+                  "split, every camera pooled.", "", "| model | " + " | ".join(report["synthetic"]) + " |",
+                  "| --- |" + " --- |" * len(report["synthetic"])]
+        for m in next(iter(report["synthetic"].values())):
+            lines.append(f"| {m} | " + " | ".join(f"{t[m]['mono']:.1f}" for t in report["synthetic"].values()) + " |")
+    else:
+        lines += ["", "### Synthetic test split", "", "No synthetic test split was generated when this ran "
+                  "(data/h1, data/h2, data/source/test): not measured."]
+    return lines
+
+
+_COLOUR_AUG = {"white_balance": 0.0, "gamma": [1.0, 1.0], "jpeg_p": 0.0}
 
 
 def _mean(rows: list[dict]) -> dict:
@@ -279,11 +396,110 @@ def _mean(rows: list[dict]) -> dict:
     return {"pairs": len(rows), **{k: float(np.mean([r[k] for r in rows])) for k in keys}}
 
 
-def evaluate_all() -> int:
+def mediapipe_fused_predictions(capture, cams_frames: dict[int, np.ndarray], train_frames: tuple[int, int]) -> dict:
+    """The distillation's 'fused' 3D labels as a prediction (adapter.distill): each camera's
+    MediaPipe world landmarks averaged with the other cameras' rotated by R estimated from
+    MediaPipe's predictions on the training frames (no calibration), on every frame."""
+    from adapter.data.real_pairs import mediapipe_world
+    from adapter.distill import fuse_views, rotate_into, teacher_rotations
+
+    cams = tuple(sorted(cams_frames))
+    world = {c: mediapipe_world(capture.path, c) for c in cams}
+    rot = teacher_rotations({c: (w[0][(w[0] >= train_frames[0]) & (w[0] < train_frames[1])],
+                                 w[1][(w[0] >= train_frames[0]) & (w[0] < train_frames[1])]) for c, w in world.items()},
+                            capture.uv, capture.K, cams, np.arange(*train_frames), "estimated")
+    out = {}
+    for c, frames in cams_frames.items():
+        joints = []
+        for f in frames:
+            own = world[c][1][np.searchsorted(world[c][0], f)]
+            others = [rotate_into(world[o][1][np.searchsorted(world[o][0], f)], rot, o, c)
+                      for o in cams if o != c and f in world[o][0]]
+            joints.append(fuse_views(own, others))
+        out[c] = {"frames": frames, "joints": np.stack(joints), "conf": None, "uv": capture.uv[c, frames]}
+    return {"cams": out, "rotation": None}
+
+
+def stb_row(path: str | Path) -> dict:
+    """One checkpoint on the real STB pair (assets/stb, frame 0, STB's own labels; adapter.demo's
+    crops and scoring): mean joint error of the left view, the right view and their fusion, mm."""
+    import cv2
+
+    from adapter.checkpoint import load_checkpoint
+    from adapter.demo import stb_frame0
+    from adapter.paths import STB_DIR
+    from adapter.predict import predict_crops
+    from handpose.crop import crop_image
+    from handpose.geometry import fuse
+    from handpose.metrics import joint_errors
+
+    model, payload = load_checkpoint(path)
+    boxes, truth = stb_frame0(STB_DIR)
+    images = [cv2.cvtColor(cv2.imread(str(STB_DIR / n), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+              for n in ("BB_left_0.png", "BB_right_0.png")]
+    crops = np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)])
+    pred = predict_crops(model, crops, left=True, bone_mm=float(payload.get("reference_bone_mm", 80.0)))
+    fused, _ = fuse(pred.joints[0], pred.joints[1], np.eye(3), pred.confidence[0], pred.confidence[1])
+    return {k: float(joint_errors(j, truth).mean()) for k, j in
+            (("left", pred.joints[0]), ("right", pred.joints[1]), ("fused", fused))}
+
+
+def synthetic_splits(limit: int) -> list[tuple[str, str]]:
+    """The synthetic test splits there are: (root, split) of the headsets h1, h2, else the
+    source domain's test split."""
+    found = [(str(SYNTH_TEST / h), "test") for h in ("h1", "h2") if (SYNTH_TEST / h / "test").is_dir()]
+    if not found and (SYNTH_TEST / "source" / "test").is_dir():
+        found = [(str(SYNTH_TEST / "source"), "test")]
+    return found if limit else []
+
+
+def synthetic_row(path: str | Path, root: str, split: str, limit: int) -> dict:
+    """One checkpoint's Mono (mean joint error, mm, scale-aligned) on the first `limit` crops
+    of a synthetic test split (every camera pooled; left hands mirrored, as in pre-training)."""
+    from adapter.checkpoint import load_checkpoint
+    from adapter.data.datasets import SingleViewDataset
+    from adapter.predict import predict_crops
+    from handpose.metrics import joint_errors
+
+    ds = SingleViewDataset(root, split, mirror_left=True)
+    n = min(limit, len(ds))
+    items = [ds[i] for i in range(n)]
+    crops = np.stack([np.round((np.asarray(it["image"]).transpose(1, 2, 0) + 0.5) * 255.0).astype(np.uint8)
+                      for it in items])
+    gt = np.stack([np.asarray(it["joints"], dtype=np.float64) for it in items])
+    model, payload = load_checkpoint(path)
+    bone = float(payload.get("reference_bone_mm", 80.0))
+    joints = np.concatenate([predict_crops(model, crops[i:i + 64], bone_mm=bone).joints for i in range(0, n, 64)])
+    return {"crops": int(n), "mono": float(joint_errors(joints, gt).mean())}
+
+
+def _frames_subsets(train_frames: tuple[int, int], frames: np.ndarray) -> dict[str, np.ndarray]:
+    inside = (frames >= train_frames[0]) & (frames < train_frames[1])
+    return {"all": frames, "held_out": frames[~inside], "trained": frames[inside]}
+
+
+def _carried(previous: dict, done: set[tuple[str, str]]) -> tuple[dict, dict]:
+    """From the previous report: the adapted shipped models' all-frames pair rows and their
+    adaptation records whose runs are gone from runs/real, marked carried."""
+    rows, gains = {}, {}
+    for key, p in previous.get("pairs", {}).items():
+        for m, r in p.get("methods", {}).items():
+            src = m.removeprefix("adapted ")
+            if m.startswith("adapted ") and src in SHIPPED and (src, key) not in done:
+                rows.setdefault(key, {})[m] = {**r, "carried": True}
+    for k, g in previous.get("adaptation", {}).items():
+        key, src = k.split(" ")[0], k.split("(")[-1].rstrip(")")
+        if src in SHIPPED and (src, key) not in done:
+            gains[k] = {**g, "carried": True}
+    return rows, gains
+
+
+def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int = 400) -> int:
     from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
         triangulated_reference
 
     t0 = time.perf_counter()
+    machine_start = machine()
     capture = load_capture()
     ref = triangulated_reference(capture)
     root = images_dir()
@@ -295,36 +511,48 @@ def evaluate_all() -> int:
         crops[c] = (np.stack([x[0] for x in cut]), np.stack([x[1] for x in cut]))
     print(f"reference: {ref.summary()['frames_valid']} frames, reprojection median "
           f"{ref.summary()['reprojection_px_median']:.1f} px; crops cut ({time.perf_counter() - t0:.0f} s)", flush=True)
-    methods = {"MediaPipe (world)": mediapipe_predictions(capture, cams_frames)}
-    for name, path in SHIPPED.items():
-        methods[f"shipped {name}"] = model_predictions(path, capture, cams_frames, crops)
+    distilled = distilled_models()
+    distill_records = {k: json.loads((p.parent / "distill.json").read_text()) for k, p in distilled.items()}
+    for k, rec in distill_records.items():
+        if tuple(rec["config"]["train_frames"]) != tuple(train_frames):
+            raise SystemExit(f"{k} was distilled on frames {rec['config']['train_frames']}, the held-out "
+                             f"tables are for --train-frames {train_frames}: move it away or pass its frames")
+    methods = {"MediaPipe (world)": mediapipe_predictions(capture, cams_frames),
+               "MediaPipe (fused 4 views)": mediapipe_fused_predictions(capture, cams_frames, train_frames)}
+    for name, path in source_models().items():
+        methods[method_name(name)] = model_predictions(path, capture, cams_frames, crops)
         print(f"predicted {name} ({time.perf_counter() - t0:.0f} s)", flush=True)
     gts = {c: ref.joints[c, cams_frames[c]] for c in range(n)}
     cameras = {capture.cams[c]: {"index": c, "frames": int(len(cams_frames[c])),
                                  **{m: _camera_row(p["cams"][c], gts[c], capture.K[c]) for m, p in methods.items()}}
                for c in range(n)}
     adapted = adapted_runs()
-    pairs, adaptation = {}, {}
+    previous_path = ROOT / "bench" / "results" / "real.json"
+    previous = json.loads(previous_path.read_text()) if previous_path.is_file() else {}
+    carried_rows, carried_gains = _carried(previous, {(src, f"{a}-{b}") for src, a, b in adapted})
+    pairs, adaptation = {}, dict(carried_gains)
     for a, b in PAIRS:
         common = np.intersect1d(cams_frames[a], cams_frames[b])
-        ga, gb = ref.joints[a, common], ref.joints[b, common]
         r_calib = capture.pair_rotation(a, b)
-        rows = {}
         pair_methods = dict(methods)
         for (src, pa, pb), path in adapted.items():
             if (pa, pb) == (a, b):
-                pair_methods[f"adapted {src}"] = model_predictions(
+                pair_methods[adapted_name(src)] = model_predictions(
                     path, capture, {a: cams_frames[a], b: cams_frames[b]}, crops)
-        for m, p in pair_methods.items():
-            rows[m] = _pair_row(_select(p["cams"][a], common), _select(p["cams"][b], common), ga, gb,
-                                r_calib, capture.K[a], capture.K[b], p["rotation"])
         key = f"{a}-{b}"
+        subsets = {}
+        for sub, frames in _frames_subsets(train_frames, common).items():
+            ga, gb = ref.joints[a, frames], ref.joints[b, frames]
+            subsets[sub] = {m: _pair_row(_select(p["cams"][a], frames), _select(p["cams"][b], frames), ga, gb,
+                                         r_calib, capture.K[a], capture.K[b], p["rotation"])
+                            for m, p in pair_methods.items()}
+        rows = {**subsets["all"], **carried_rows.get(key, {})}
         pairs[key] = {"cams": [capture.cams[a], capture.cams[b]], "angle_deg": rows["shipped cross"]["pair_angle_deg"],
-                      "methods": rows}
-        for src in SHIPPED:
-            if f"adapted {src}" in rows:
+                      "methods": rows, "held_out": subsets["held_out"], "trained": subsets["trained"]}
+        for src in source_models():
+            if adapted_name(src) in subsets["all"]:
                 log = json.loads((adapted[(src, a, b)].parent / "log.json").read_text())
-                before, after = rows[f"shipped {src}"], rows[f"adapted {src}"]
+                before, after = rows[method_name(src)], rows[adapted_name(src)]
                 cfg = log["config"]
                 adaptation[f"{key} ({src})"] = {
                     "epochs": cfg["epochs"], "batch_size": cfg["batch_size"], "bf16": cfg["bf16"],
@@ -337,27 +565,56 @@ def evaluate_all() -> int:
                     "dual_m_estimated_r_after": after["dual_m_estimated_r"],
                     "r_error_before_deg": before["r_paper_error_deg"],
                     "r_error_learned_deg": after.get("r_learned_error_deg"),
+                    "held_out_mono_m_before": subsets["held_out"][method_name(src)]["mono_m"],
+                    "held_out_mono_m_after": subsets["held_out"][adapted_name(src)]["mono_m"],
+                    "held_out_dual_m_before": subsets["held_out"][method_name(src)]["dual_m_paper_r"],
+                    "held_out_dual_m_after": subsets["held_out"][adapted_name(src)]["dual_m_paper_r"],
                     "history": log["history"]}
         print(f"pair {key}: " + ", ".join(f"{m} {r['mono_m']:.1f}/{r['dual_m_paper_r']:.1f}" for m, r in rows.items()),
               flush=True)
-    all_methods = sorted({m for p in pairs.values() for m in p["methods"]}, key=lambda m: (m.startswith("adapted"), m))
-    mean = {m: _mean([p["methods"][m] for p in pairs.values() if m in p["methods"]]) for m in all_methods}
-    # The shipped models again on the adapted pairs only, so before/after compare like with like.
-    for src in SHIPPED:
-        done = [k for k, p in pairs.items() if f"adapted {src}" in p["methods"]]
-        if done and len(done) < len(pairs):
-            mean[f"shipped {src} (adapted pairs only)"] = _mean([pairs[k]["methods"][f"shipped {src}"] for k in done])
-    by_length: dict[tuple[int, int], list[str]] = {}
+
+    def order(m: str) -> tuple:
+        return (m.startswith("adapted") or m.endswith("+ adapted"), m.startswith("distilled"), m)
+
+    def means(part: str) -> dict:
+        names = sorted({m for p in pairs.values() for m in p[part]}, key=order)
+        out = {m: _mean([p[part][m] for p in pairs.values() if m in p[part]]) for m in names}
+        # The starting models again on the adapted pairs only, so before/after compare like with like.
+        for src in source_models():
+            done = [k for k, p in pairs.items() if adapted_name(src) in p[part]]
+            if done and len(done) < len(pairs):
+                out[f"{method_name(src)} (adapted pairs only)"] = _mean([pairs[k][part][method_name(src)] for k in done])
+        return out
+
+    mean, mean_held_out, mean_trained = means("methods"), means("held_out"), means("trained")
+    with_images = np.unique(np.concatenate(list(cams_frames.values())))
+    frames_count = {sub: int(len(v)) for sub, v in _frames_subsets(train_frames, with_images).items()}
+    print(f"STB and synthetic ({time.perf_counter() - t0:.0f} s)", flush=True)
+    scored = {method_name(k): p for k, p in source_models().items()}
+    scored.update({adapted_name(src) + f" ({a}-{b})": p for (src, a, b), p in adapted.items() if src not in SHIPPED})
+    stb = {m: stb_row(p) for m, p in scored.items()}
+    synthetic = {f"{Path(r).name}/{sp}": {m: synthetic_row(p, r, sp, synth_limit) for m, p in scored.items()}
+                 for r, sp in synthetic_splits(synth_limit)}
+    by_length: dict[tuple[str, int, int], list[str]] = {}
     for key, g in adaptation.items():
-        by_length.setdefault((g["epochs"], g["batch_size"]), []).append(key.split(" ")[0])
-    commands = [f"python -m bench.bench_real adapt --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
-                for (e, bs), keys in sorted(by_length.items())] + ["python -m bench.bench_real"]
-    report = {"machine": machine(), "caveat": CAVEAT, "reference": ref.summary(),
+        src = key.split("(")[-1].rstrip(")")
+        by_length.setdefault((src, g["epochs"], g["batch_size"]), []).append(key.split(" ")[0])
+    commands = [_distill_command(rec) for rec in distill_records.values()]
+    commands += [f"python -m bench.bench_real adapt --model {src} --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
+                 for (src, e, bs), keys in sorted(by_length.items())]
+    commands += ["python -m bench.bench_real" + (f" --train-frames {train_frames[0]} {train_frames[1]}"
+                                                 if tuple(train_frames) != TRAIN_FRAMES else "")]
+    report = {"machine": machine_start, "caveat": CAVEAT, "distill_caveat": DISTILL_CAVEAT, "reference": ref.summary(),
               "capture": str(capture.path), "images": str(root), "box_margin": 1.375,
               "methods": {m: ("MediaPipe Hands 0.10.21 world landmarks (from the capture's npz)" if m.startswith("MediaPipe")
-                              else SHIPPED[m.split()[1]]) for m in methods},
-              "cameras": cameras, "pairs": pairs, "mean": mean, "adaptation": adaptation, "commands": commands,
-              "seconds": time.perf_counter() - t0}
+                              else str(Path(p).relative_to(ROOT))) for m, p in
+                          [("MediaPipe (world)", None), ("MediaPipe (fused 4 views)", None)] +
+                          [(method_name(k), v) for k, v in source_models().items()]},
+              "train_frames": list(train_frames), "frames_in_subsets": frames_count,
+              "cameras": cameras, "pairs": pairs, "mean": mean, "mean_held_out": mean_held_out,
+              "mean_trained": mean_trained, "adaptation": adaptation, "distillations": distill_records,
+              "stb": stb, "synthetic": synthetic, "synthetic_limit": synth_limit, "commands": commands,
+              "machine_end": machine(), "seconds": time.perf_counter() - t0}
     print(markdown(report))
     write_json("real.json", report)
     DOC.parent.mkdir(parents=True, exist_ok=True)
@@ -366,19 +623,45 @@ def evaluate_all() -> int:
     return 0
 
 
+def _distill_command(rec: dict) -> str:
+    """The `python -m adapter distill` line of a distillation record (its non-default settings)."""
+    from dataclasses import asdict
+
+    from adapter.distill import DistillConfig
+
+    default = json.loads(json.dumps(asdict(DistillConfig())))
+    parts = ["python -m adapter distill"]
+    for k, v in rec["config"].items():
+        if k == "augmentation":
+            for ak, av in v.items():
+                if av != default["augmentation"][ak]:
+                    parts.append(f"--aug-{ak.replace('_', '-')} " + " ".join(map(str, av if isinstance(av, list) else [av])))
+        elif v != default[k]:
+            if isinstance(v, bool):
+                parts.append(f"--{'' if v else 'no-'}{k.replace('_', '-')}")
+            else:
+                parts.append(f"--{k.replace('_', '-')} " + " ".join(map(str, v if isinstance(v, list) else [v])))
+    return " ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd")
     ad = sub.add_parser("adapt", help="S2DHand on the real unlabeled pairs, resumable")
     ad.add_argument("--pairs", nargs="+", type=parse_pair, default=list(PAIRS))
-    ad.add_argument("--model", choices=sorted(SHIPPED), default="cross")
+    ad.add_argument("--model", default="cross", help="cross, indomain or a distillation under runs/real "
+                    "(distill_*)")
     ad.add_argument("--epochs", type=int, default=3)
     ad.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--train-frames", type=int, nargs=2, default=list(TRAIN_FRAMES),
+                   help="the distillations' training block [first, end); the other frames are the held-out ones")
+    p.add_argument("--synthetic-limit", type=int, default=400,
+                   help="crops of each synthetic test split scored per model (0: none)")
     a = p.parse_args(argv)
     if a.cmd == "adapt":
         adapt_pairs(a.pairs, a.model, a.epochs, a.batch_size)
         return 0
-    return evaluate_all()
+    return evaluate_all(tuple(a.train_frames), a.synthetic_limit)
 
 
 if __name__ == "__main__":
