@@ -189,11 +189,12 @@ def teacher_crops(cfg: DistillConfig) -> TeacherCrops:
     return TeacherCrops(crops, np.array(which), np.array(frame_ids), rotations)
 
 
-def distill(cfg: DistillConfig) -> dict:
+def distill(cfg: DistillConfig, resume: bool = False) -> dict:
     """Label the training frames' crops (`teacher_crops`) and fine-tune cfg.init on them
     with adapter.pretrain's loop. Writes <out>/detnet_<trunk>.pt (its payload carries
     `distill_config`), summary.json (pretrain's) and distill.json (this config, the crops
-    per camera, the frames trained on, the fusion's rotations). Returns distill.json's dict."""
+    per camera, the frames trained on, the fusion's rotations). resume: continue from
+    <out>/last.pt (saved every epoch and on SIGTERM/SIGINT). Returns distill.json's dict."""
     from adapter.checkpoint import load_checkpoint, save_checkpoint
 
     if cfg.threads:
@@ -204,7 +205,7 @@ def distill(cfg: DistillConfig) -> dict:
                           batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                           final_lr_fraction=cfg.final_lr_fraction, bf16=cfg.bf16, augment=cfg.augment,
                           seed=cfg.seed, threads=cfg.threads, init=cfg.init, augmentation=cfg.augmentation)
-    summary = pretrain(pcfg, crops=teacher.crops)
+    summary = pretrain(pcfg, resume=resume, crops=teacher.crops)
     record = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(teacher.crops),
               "crops_per_camera": {int(c): int((teacher.cams == c).sum()) for c in np.unique(teacher.cams)},
               "frames_trained": sorted({int(f) for f in teacher.frames}),
@@ -225,16 +226,19 @@ def distill(cfg: DistillConfig) -> dict:
     return record
 
 
-def parse_args(argv: list[str] | None = None) -> DistillConfig:
+def parse_args(argv: list[str] | None = None) -> tuple[DistillConfig, bool]:
+    """The command line as (config, resume)."""
     p = argparse.ArgumentParser(prog="python -m adapter distill", description=__doc__.splitlines()[0])
     add_config_arguments(p, DistillConfig)
-    return config_from_args(DistillConfig, p.parse_args(argv))
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    a = p.parse_args(argv)
+    return config_from_args(DistillConfig, a), a.resume
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_args(argv)
+    cfg, resume = parse_args(argv)
     print("config:", json.dumps(asdict(cfg)))
-    record = distill(cfg)
+    record = distill(cfg, resume=resume)
     print(f"distilled: {record['crops']} crops of frames {cfg.train_frames[0]}-{cfg.train_frames[1] - 1}, "
           f"{cfg.labels_3d} 3D labels, {record['train_seconds'] / 60:.1f} min, model {record['checkpoint']}")
     return 0 if record["finished"] else 130

@@ -59,8 +59,10 @@ DISTILL_CAVEAT = ("The distilled models learnt from MediaPipe's 2D (heatmaps) an
                   "is MediaPipe's 2D triangulated: they are flattered by it as MediaPipe is, most on "
                   "the frames they were trained on; the held-out frames never entered training "
                   "(neither images nor labels), STB below has independent labels.")
+# Hand-written findings below this line of the doc are kept when the tables are regenerated.
+NOTES_MARKER = "<!-- notes: kept by bench_real -->"
 TRAIN_FRAMES = (0, 60)  # the distillation's default block; the rest of frames 0-99 is held out
-SYNTH_TEST = Path("/work/main/data")  # headset test splits h1, h2 (or source/test), when generated
+SYNTH_TEST = ROOT / "data"  # headset test splits h1, h2 (or source/test), when generated
 
 
 def parse_pair(text: str) -> tuple[int, int]:
@@ -447,8 +449,16 @@ def stb_row(path: str | Path) -> dict:
 def synthetic_splits(limit: int) -> list[tuple[str, str]]:
     """The synthetic test splits there are: (root, split) of the headsets h1, h2, else the
     source domain's test split."""
-    found = [(str(SYNTH_TEST / h), "test") for h in ("h1", "h2") if (SYNTH_TEST / h / "test").is_dir()]
-    if not found and (SYNTH_TEST / "source" / "test").is_dir():
+    from adapter.data.datasets import DataError, load_annotations
+
+    def ready(root: Path) -> bool:
+        try:
+            return len(load_annotations(root, "test")["image"]) > 0
+        except (DataError, OSError, KeyError):
+            return False
+
+    found = [(str(SYNTH_TEST / h), "test") for h in ("h1", "h2") if ready(SYNTH_TEST / h)]
+    if not found and ready(SYNTH_TEST / "source"):
         found = [(str(SYNTH_TEST / "source"), "test")]
     return found if limit else []
 
@@ -618,7 +628,9 @@ def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int 
     print(markdown(report))
     write_json("real.json", report)
     DOC.parent.mkdir(parents=True, exist_ok=True)
-    DOC.write_text(markdown(report))
+    old = DOC.read_text() if DOC.is_file() else ""
+    notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else ""
+    DOC.write_text(markdown(report) + ("\n" + notes if notes else ""))
     print(f"wrote {DOC.relative_to(ROOT)}")
     return 0
 

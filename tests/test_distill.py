@@ -151,3 +151,16 @@ def test_a_few_distillation_steps_lower_the_loss(tmp_path):
     payload = read_checkpoint(record["checkpoint"])
     assert payload["distill_frames_trained"] == record["frames_trained"]
     assert max(record["frames_trained"]) < 40
+
+
+def test_distill_settings_come_from_the_command_line():
+    cfg, resume = ds.parse_args(["--cams", "0", "2", "--train-frames", "0", "40", "--labels-3d", "world",
+                                 "--aug-jpeg-p", "0.5", "--aug-gamma", "0.8", "1.25", "--aug-white-balance", "0.1",
+                                 "--resume"])
+    assert resume
+    assert cfg.cams == (0, 2) and cfg.train_frames == (0, 40) and cfg.labels_3d == "world"
+    assert cfg.augmentation.jpeg_p == 0.5 and cfg.augmentation.gamma == (0.8, 1.25)
+    assert cfg.augmentation.white_balance == 0.1 and cfg.augmentation.zoom == AugmentConfig().zoom
+    assert not cfg.bf16  # fp32 by default: bf16 is emulated on this CPU
+    with pytest.raises(SystemExit):
+        ds.parse_args(["--labels-3d", "triangulated"])
