@@ -24,6 +24,9 @@ Which label feeds which term of the DetNet loss (adapter.loss, the weights uncha
   and averaged joint by joint with this view's (a plain mean: MediaPipe gives no per-joint
   confidence to attend on, only a per-hand handedness score). With `--cams A B` that is
   exactly a pair's two views.
+Rehearsal (`--rehearsal data/source`): synthetic crops mixed into the same batches with
+their own ground truth in every term (heatmaps from their 2D, delta / location from their
+3D), so the real-image fine-tune does not forget the synthetic domain.
 No calibration and no reference are read to make a label. The training itself is
 adapter.pretrain's loop (`pretrain(cfg, crops=CropSet)`), fine-tuning `--init`, fp32
 (bf16 is emulated on this CPU; the branch `speed` replaces that bool by a precision setting).
@@ -73,6 +76,9 @@ class DistillConfig:
     seed: int = setting(0, "seed of the batch order and augmentation")
     threads: int = setting(1, "torch intra-op threads (0: torch's default)")
     limit: int = setting(0, "use only the first N crops (0: all); for tests")
+    rehearsal: tuple[str, ...] = setting((), "synthetic sets whose train-split crops are mixed in with their own "
+                                         "labels, against forgetting (none by default)")
+    rehearsal_count: int = setting(0, "how many rehearsal crops (the first N; 0: as many as real crops)")
     augmentation: AugmentConfig = setting(default_factory=AugmentConfig, prefix="aug")
 
 
@@ -200,13 +206,21 @@ def distill(cfg: DistillConfig, resume: bool = False) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     teacher = teacher_crops(cfg)
+    crops = teacher.crops
+    if cfg.rehearsal:
+        from adapter.pretrain import load_crops
+
+        synth = load_crops(cfg.rehearsal, "train", cfg.rehearsal_count or len(crops))
+        crops = CropSet(torch.cat([crops.images, synth.images]), torch.cat([crops.uv, synth.uv]),
+                        torch.cat([crops.joints, synth.joints]))
     trunk = load_checkpoint(cfg.init)[0].cfg.trunk
     pcfg = PretrainConfig(data=("<real crops: adapter.distill>",), out=cfg.out, trunk=trunk, epochs=cfg.epochs,
                           batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                           final_lr_fraction=cfg.final_lr_fraction, bf16=cfg.bf16, augment=cfg.augment,
                           seed=cfg.seed, threads=cfg.threads, init=cfg.init, augmentation=cfg.augmentation)
-    summary = pretrain(pcfg, resume=resume, crops=teacher.crops)
+    summary = pretrain(pcfg, resume=resume, crops=crops)
     record = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(teacher.crops),
+              "rehearsal_crops": len(crops) - len(teacher.crops),
               "crops_per_camera": {int(c): int((teacher.cams == c).sum()) for c in np.unique(teacher.cams)},
               "frames_trained": sorted({int(f) for f in teacher.frames}),
               "rotations": {f"{a}-{b}": np.round(r, 6).tolist() for (a, b), r in teacher.rotations.items()},

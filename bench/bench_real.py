@@ -267,7 +267,7 @@ def markdown(report: dict) -> str:
               "crops (view1/ view2/ folder, no label), initial R from all of the pair's frames; its learned R "
               "is the bundle's R.", "",
               "## Per camera: Mono (mean joint error of the camera's own prediction)", "",
-              f"> {CAVEAT}", ""]
+              f"> {CAVEAT}", "", f"> {DISTILL_CAVEAT}", ""]
     methods = list(report["methods"])
     lines += ["Mono in mm; in brackets the median 2D error in px of the method's 2D joints against the reference "
               "reprojected into the camera (for MediaPipe its own reprojection error, small by construction).", "",
@@ -275,7 +275,7 @@ def markdown(report: dict) -> str:
     for c, row in cams.items():
         lines.append(f"| {c} | {row['frames']} | " + " | ".join(
             f"{fmt(row[m]['mono'])} ({fmt(row[m]['px_2d_median'])} px)" for m in methods) + " |")
-    lines += ["", "## Per pair", "", f"> {CAVEAT}", "",
+    lines += ["", "## Per pair", "", f"> {CAVEAT}", "", f"> {DISTILL_CAVEAT}", "",
               "Dual-M with R from: the paper's 3D-only initialisation (per-frame Kabsch of the two views' "
               "predictions, chordal mean), `handpose.rotation.estimate_rotation` with the intrinsics (2D + 3D), "
               "the adapted model's learned R, and the calibration (an oracle, not available to a device). "
@@ -291,7 +291,7 @@ def markdown(report: dict) -> str:
                          f"{fmt(r.get('dual_m_learned_r'))} | {fmt(r['dual_m_calibrated_r'])} | "
                          f"{fmt(r['r_paper_error_deg'])}° | {fmt(r['r_estimated_error_deg'])}° | "
                          f"{fmt(r.get('r_learned_error_deg'))}{'°' if 'r_learned_error_deg' in r else ''} |")
-    lines += ["", "## Mean over pairs", "", f"> {CAVEAT}", "",
+    lines += ["", "## Mean over pairs", "", f"> {CAVEAT}", "", f"> {DISTILL_CAVEAT}", "",
               *_mean_table(report["mean"])]
     if any(r.get("carried") for p in report["pairs"].values() for r in p["methods"].values()):
         lines += ["", "† carried from the previous run's bench/results/real.json (its adapted.pt is no longer under "
@@ -362,8 +362,9 @@ def _distill_markdown(report: dict) -> list[str]:
             c, h = r["config"], r["history"]
             extras = [f"{a}={v}" for a, v in c["augmentation"].items() if a in _COLOUR_AUG and v != _COLOUR_AUG[a]]
             lines.append(f"| {k} | {c['labels_3d']} | {c['rotation'] if c['labels_3d'] == 'fused' else '-'} | "
-                         f"{' '.join(map(str, c['cams']))} | {r['crops']} | {c['epochs']} x "
-                         f"{r['crops'] // c['batch_size']} ({c['batch_size']}) | {c['lr']:g} | "
+                         f"{' '.join(map(str, c['cams']))} | {r['crops']}"
+                         f"{' + %d synthetic' % r['rehearsal_crops'] if r.get('rehearsal_crops') else ''} | {c['epochs']} x "
+                         f"{(r['crops'] + r.get('rehearsal_crops', 0)) // c['batch_size']} ({c['batch_size']}) | {c['lr']:g} | "
                          f"{', '.join(extras) or 'none'} | {r['train_seconds'] / 60:.1f} | "
                          f"{h[0]['loss']:.2f} -> {h[-1]['loss']:.2f} |")
     lines += ["", f"### Mean over pairs, held-out frames ({n['held_out']} frames outside {first}-{end - 1})", "",
@@ -379,7 +380,9 @@ def _distill_markdown(report: dict) -> list[str]:
     if report["synthetic"]:
         lines += ["", "### Synthetic test split (does real-image distillation cost synthetic accuracy?)", "",
                   f"Mono (mean joint error, mm, scale-aligned) on the first {report['synthetic_limit']} crops of each "
-                  "split, every camera pooled.", "", "| model | " + " | ".join(report["synthetic"]) + " |",
+                  "split, every camera pooled (source/test: the colour source domain the shipped model was "
+                  "pre-trained on, used when the headset sets h1/h2 are not generated; a rehearsal distillation "
+                  "trains on source/train, never on test).", "", "| model | " + " | ".join(report["synthetic"]) + " |",
                   "| --- |" + " --- |" * len(report["synthetic"])]
         for m in next(iter(report["synthetic"].values())):
             lines.append(f"| {m} | " + " | ".join(f"{t[m]['mono']:.1f}" for t in report["synthetic"].values()) + " |")
