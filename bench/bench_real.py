@@ -474,8 +474,16 @@ def synthetic_row(path: str | Path, root: str, split: str, limit: int) -> dict:
     from adapter.predict import predict_crops
     from handpose.metrics import joint_errors
 
+    import hashlib
+
+    from adapter.checkpoint import file_sha256
+
     ds = SingleViewDataset(root, split, mirror_left=True)
     n = min(limit, len(ds))
+    key = hashlib.sha256(f"{file_sha256(path)} {Path(root).resolve()} {split} {n} {len(ds)}".encode()).hexdigest()[:20]
+    cache = RUNS_DIR / "predictions" / f"synthetic_{key}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
     items = [ds[i] for i in range(n)]
     crops = np.stack([np.round((np.asarray(it["image"]).transpose(1, 2, 0) + 0.5) * 255.0).astype(np.uint8)
                       for it in items])
@@ -483,7 +491,10 @@ def synthetic_row(path: str | Path, root: str, split: str, limit: int) -> dict:
     model, payload = load_checkpoint(path)
     bone = float(payload.get("reference_bone_mm", 80.0))
     joints = np.concatenate([predict_crops(model, crops[i:i + 64], bone_mm=bone).joints for i in range(0, n, 64)])
-    return {"crops": int(n), "mono": float(joint_errors(joints, gt).mean())}
+    row = {"crops": int(n), "mono": float(joint_errors(joints, gt).mean())}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(row))
+    return row
 
 
 def _frames_subsets(train_frames: tuple[int, int], frames: np.ndarray) -> dict[str, np.ndarray]:
