@@ -627,7 +627,8 @@ def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int 
     commands += [f"python -m bench.bench_real adapt --model {src} --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
                  for (src, e, bs), keys in sorted(by_length.items())]
     commands += ["python -m bench.bench_real" + (f" --train-frames {train_frames[0]} {train_frames[1]}"
-                                                 if tuple(train_frames) != TRAIN_FRAMES else "")]
+                                                 if tuple(train_frames) != TRAIN_FRAMES else "")
+                 + (f" --synthetic-limit {synth_limit}" if synth_limit != 400 else "")]
     report = {"machine": machine_start, "caveat": CAVEAT, "distill_caveat": DISTILL_CAVEAT, "reference": ref.summary(),
               "capture": str(capture.path), "images": str(root), "box_margin": 1.375,
               "methods": {m: ("MediaPipe Hands 0.10.21 world landmarks (from the capture's npz)" if m.startswith("MediaPipe")
