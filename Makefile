@@ -35,9 +35,9 @@ bench: $(STAMP)
 bench-all: $(STAMP)
 	$(PY) -m bench all
 
-# The shipped bundle: the pre-trained light DetNet on the STB pair (rectified, R = identity).
+# The shipped bundle: the default light DetNet (distilled on real crops) on the STB pair (rectified, R = identity).
 bundle: $(STAMP)
-	$(PY) -m adapter export --checkpoint models/pretrained/detnet_light.pt --layout stb \
+	$(PY) -m adapter export --checkpoint models/pretrained/detnet_light_real.pt --layout stb \
 		--rotation identity --intrinsics stb --out models/bundles --force --default
 
 clean:

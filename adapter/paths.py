@@ -7,7 +7,8 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = REPO_ROOT / "models"
-DEFAULT_CHECKPOINT = MODELS_DIR / "pretrained" / "detnet_light.pt"
+# The shipped default: the synthetic-source model distilled on real colour crops (models/README.md).
+DEFAULT_CHECKPOINT = MODELS_DIR / "pretrained" / "detnet_light_real.pt"
 BUNDLES_DIR = MODELS_DIR / "bundles"  # model bundles (handpose/bundle.py), the shipped one among them
 # Real data the repository carries (a clone has no ../shared): the STB pair and articulations.
 ASSETS_DIR = REPO_ROOT / "assets"
