@@ -43,9 +43,13 @@ from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.data.pairs import MAX_SKIPPED
 from adapter.detnet import DetNet
 from adapter.errors import ConfigError, StaleStateError, TrainingError
-from adapter.loss import WEIGHTS, LossWeights, cell_gaussians, detnet_loss, make_targets
+from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, cell_gaussians, make_targets
 from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
-from adapter.training import Schedule, run_epochs, steps_per_epoch
+from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
+    precision_trial, resolve_device, resumed_precision, step_loss
+from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
+    precision_trial, resolve_device, resumed_precision, step_loss
+from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch
 from handpose.geometry import rotation_angle
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
@@ -98,7 +102,11 @@ class AdaptConfig:
     bone_norm: bool = setting(True, "location targets divided by their own 0 -> 9 bone, as DetNet's are "
                               "(--no-bone-norm: the pseudo-labels as they are)")
     freeze_bn: bool = setting(False, "keep the student's BatchNorm statistics, the pre-trained ones, never updated")
-    bf16: bool = setting(True, "bf16 autocast (--no-bf16: fp32, faster on CPUs without native bf16)")
+    precision: str = setting("auto", "fp32, bf16 autocast, or auto: fp32 where bf16 is not native, else "
+                             "the faster of the two on the first batch whose loss matches (adapter.runtime)",
+                             choices=PRECISIONS)
+    device: str = setting("cpu", "where to adapt: cpu, cuda, cuda:N")
+    compile: bool = setting(False, "torch.compile the student's forward and loss (about a minute to compile)")
     seed: int = setting(0, "seed of the batch order and of everything random")
     stop_after: int = setting(0, "end this invocation after N steps with a resumable state (0: never)")
     save_every: int = setting(0, "also save the resumable state every N steps of an epoch (0: at epoch ends)")
@@ -117,6 +125,8 @@ class AdaptConfig:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -131,30 +141,43 @@ def config_record(cfg: AdaptConfig) -> dict:
 
 # Settings added after runs were first recorded; their defaults are how every run behaved before.
 _ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
-          "max_skipped")
+          "max_skipped", "device", "compile")
 _BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")
+# Settings that change where and how fast a run computes, not what: a run may resume elsewhere.
+_HOW_RUN = ("device", "compile")
 
 
 def stored_config(record: dict) -> dict:
     """A stored config record, completed with the settings added since it was written (as
-    those runs behaved), so it compares equal to the same run's fresh record."""
-    return {**_BEFORE_ADDED, **record}
+    those runs behaved; the old `bf16` bool as its `precision`), so it compares equal to the
+    same run's fresh record."""
+    return {**_BEFORE_ADDED, **legacy_precision(record)}
+
+
+def settings_differ(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The settings in which a stored config record (stored_config'd) and a wanted one
+    differ, less `ignore` and where the run is computed (_HOW_RUN). A wanted precision
+    "auto" matches any stored one: the stored run's choice is what auto resumes with."""
+    skip = set(ignore) | set(_HOW_RUN)
+    stored = {k: v for k, v in stored.items() if k not in skip}
+    wanted = {k: v for k, v in wanted.items() if k not in skip}
+    if wanted.get("precision") == "auto" and "precision" in stored:
+        wanted["precision"] = stored["precision"]
+    return sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
 
 
 def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Path) -> None:
     """Refuse to continue a state that is not this run: a different pre-trained file (same
     name, new bytes included) or different settings. Only the length (epochs, stop_after,
     save_every) may differ: a finished run can be extended."""
-    stored = {k: v for k, v in stored_config(state.get("adapt_config", {})).items() if k not in _RUN_LENGTH}
-    wanted = {k: v for k, v in config_record(cfg).items() if k not in _RUN_LENGTH}
+    diff = settings_differ(stored_config(state.get("adapt_config", {})), config_record(cfg), _RUN_LENGTH)
     if state.get("source_sha256") != source_sha256:
         raise StaleStateError(f"{path} was made from another pre-trained model than {cfg.checkpoint} "
                               f"(sha256 {str(state.get('source_sha256'))[:12]} vs {source_sha256[:12]}); "
                               "delete it or choose another --out")
-    if stored != wanted:
-        diff = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
+    if diff:
         raise StaleStateError(f"{path} was made with other settings ({', '.join(diff)}); "
                               "delete it or choose another --out")
 
@@ -170,11 +193,16 @@ class TeacherView(NamedTuple):
 
 
 @torch.no_grad()
-def teacher_predict(model: DetNet, x: torch.Tensor, bf16: bool) -> TeacherView:
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        out = model(x.contiguous(memory_format=torch.channels_last))
-    joints = out.joints.float()
-    return TeacherView(joints - joints[:, :1], out.confidence.float(), out.heatmaps.float(), out.peaks.float())
+def teacher_predict(model: DetNet, x: torch.Tensor, precision: str = "fp32",
+                    device: torch.device = torch.device("cpu")) -> TeacherView:
+    """The teacher on a batch x (B, 3, 128, 128) (moved to the model's `device`), under the
+    precision's autocast; the view comes back on the CPU in fp32, where the pseudo-labels
+    are made."""
+    with autocast(device, precision):
+        out = model(x.to(device).contiguous(memory_format=torch.channels_last))
+    joints = out.joints.float().cpu()
+    return TeacherView(joints - joints[:, :1], out.confidence.float().cpu(), out.heatmaps.float().cpu(),
+                       out.peaks.float().cpu())
 
 
 def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Tensor | None:
@@ -205,14 +233,15 @@ def json_number(x: torch.Tensor) -> float | None:
 
 
 @torch.no_grad()
-def initial_rotation_from(model: DetNet, pairs: PairSet, n: int, bf16: bool, batch: int = 64) -> torch.Tensor:
+def initial_rotation_from(model: DetNet, pairs: PairSet, n: int, precision: str = "fp32", batch: int = 64,
+                          device: torch.device = torch.device("cpu")) -> torch.Tensor:
     """Paper step "Initialisation": R0 = mean over the first n pairs of rot(J̄1_i, J̄2_i)."""
     j1s, j2s = [], []
     for start in range(0, min(n, len(pairs)), batch):
         idx = torch.arange(start, min(start + batch, n, len(pairs)))
         x1, x2 = pairs.batch(idx)
-        j1s.append(teacher_predict(model, x1, bf16).joints)
-        j2s.append(teacher_predict(model, x2, bf16).joints)
+        j1s.append(teacher_predict(model, x1, precision, device).joints)
+        j2s.append(teacher_predict(model, x2, precision, device).joints)
     return s2dhand.initial_rotation(torch.cat(j1s), torch.cat(j2s))
 
 
@@ -245,6 +274,23 @@ def paper_labels(cfg: AdaptConfig) -> LabelFn:
     return labels
 
 
+def targets_to(t: Targets, device: torch.device) -> Targets:
+    """The targets on `device` (they are made on the CPU, with the pseudo-labels)."""
+    return Targets(*(None if v is None else v.to(device) for v in t))
+
+
+def first_batch_loss(cfg: AdaptConfig, teacher: DetNet, student: torch.nn.Module, pairs: PairSet,
+                     precision: str, device: torch.device) -> torch.Tensor:
+    """The student's loss on the first batch of epoch 0, the teacher's fp32 predictions as
+    targets (no pseudo-labels: enough for `--precision auto` to time and compare a step)."""
+    x1, x2 = pairs.batch(epoch_batches(len(pairs), cfg.batch_size, cfg.seed, 0)[0])
+    v1, v2 = teacher_predict(teacher, x1, "fp32", device), teacher_predict(teacher, x2, "fp32", device)
+    t = make_targets(torch.cat([v1.joints, v2.joints]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
+                     bone_norm=cfg.bone_norm)
+    return step_loss(student, torch.cat([x1, x2]).to(device), targets_to(t, device), device, precision,
+                     cfg.loss_weights).total
+
+
 def freeze_batchnorm(model: torch.nn.Module) -> None:
     """BatchNorm layers normalise with their stored statistics and never update them, while
     the rest of `model` trains."""
@@ -267,6 +313,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     the checkpoint and the batch size have been found usable. on_step: called after every
     step with its log entry plus steps_per_epoch and epochs (the job worker records progress)."""
     out = Path(cfg.out)
+    device = resolve_device(cfg.device)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit, cfg.max_skipped)
     per_epoch = steps_per_epoch(len(pairs), cfg.batch_size, "pairs")
     torch.manual_seed(cfg.seed)
@@ -274,7 +321,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     source_sha256 = file_sha256(cfg.checkpoint)
     bone_mm = float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM))
     labels = labels if labels is not None else paper_labels(cfg)
-    student.to(memory_format=torch.channels_last)  # 25% faster bf16 convolutions here
+    student.to(device=device, memory_format=torch.channels_last)  # faster in fp32 and bf16 (runtime.step_loss)
     teacher = copy.deepcopy(student).eval()
     student.train()
     if cfg.freeze_bn:
@@ -291,30 +338,40 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
         r, r0 = state["rotation"].double(), state["rotation0"].double()
         start_epoch, start_step = state["epoch"], state["step"]
         history, steps_log, elapsed = state["history"], state["steps_log"], state["elapsed_s"]
+        choice = resumed_precision(state, stored_config(state["adapt_config"])["precision"])
         print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
-    elif initial_rotation is not None:
-        r0 = torch.as_tensor(np.asarray(initial_rotation), dtype=torch.float64)
-        r = r0.clone()
-        print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
     else:
-        t0 = time.perf_counter()
-        r0 = initial_rotation_from(teacher, pairs, cfg.n_init, cfg.bf16).double()
-        r = r0.clone()
-        print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
-              f"({time.perf_counter() - t0:.1f} s)")
+        choice = choose_precision(cfg.precision, device, lambda: precision_trial(
+            student, lambda m, p: first_batch_loss(cfg, teacher, m, pairs, p, device), device))
+        if initial_rotation is not None:
+            r0 = torch.as_tensor(np.asarray(initial_rotation), dtype=torch.float64)
+            r = r0.clone()
+            print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
+        else:
+            t0 = time.perf_counter()
+            r0 = initial_rotation_from(teacher, pairs, cfg.n_init, choice.precision, device=device).double()
+            r = r0.clone()
+            print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
+                  f"({time.perf_counter() - t0:.1f} s)")
+    precision = choice.precision
     out.mkdir(parents=True, exist_ok=True)
+
+    def forward(x: torch.Tensor, targets: Targets) -> LossTerms:
+        return step_loss(student, x, targets, device, precision, cfg.loss_weights)
+
+    forward = maybe_compile(forward, cfg.compile)
 
     def save(epoch: int, step: int, elapsed: float) -> None:
         save_checkpoint(last, student, teacher=teacher.state_dict(), optimizer=opt.state_dict(),
                         rotation=r, rotation0=r0, epoch=epoch, step=step, history=history,
                         steps_log=steps_log, elapsed_s=elapsed, reference_bone_mm=bone_mm,
-                        adapt_config=config_record(cfg), source_sha256=source_sha256)
+                        adapt_config=config_record(cfg), source_sha256=source_sha256, precision=choice.record())
 
     def step_fn(epoch: int, step: int, index: torch.Tensor) -> dict:
         nonlocal r
         x1, x2 = pairs.batch(index)
         # 1. teacher predicts both views
-        v1, v2 = teacher_predict(teacher, x1, cfg.bf16), teacher_predict(teacher, x2, cfg.bf16)
+        v1, v2 = teacher_predict(teacher, x1, precision, device), teacher_predict(teacher, x2, precision, device)
         j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
         if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
             raise TrainingError(f"the teacher's predictions are not finite at epoch {epoch}, step "
@@ -325,10 +382,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
         targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
                                weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)
         # 3. student step on both views
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred = student(torch.cat([x1, x2]).contiguous(memory_format=torch.channels_last))
-        terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets,
-                            cfg.loss_weights)
+        terms = forward(torch.cat([x1, x2]).to(device), targets_to(targets, device))
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
@@ -366,19 +420,21 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
 
     print(f"adapt: {len(pairs)} pairs {cfg.cams[0]}-{cfg.cams[1]}, {cfg.epochs} epochs x {per_epoch} "
           f"steps of {cfg.batch_size}, lr {cfg.lr}, alpha {cfg.alpha}, beta {cfg.beta}, "
-          f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}")
+          f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}, {precision} ({choice.reason}), {device}, compile {cfg.compile}")
     schedule = Schedule.of(cfg, len(pairs), start_epoch, start_step)
     stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save, elapsed, last)
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "skipped_pairs": pairs.skipped,
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
                "rotation0": r0.tolist(), "rotation": r.tolist(),
-               "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))}
+               "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy())),
+               "precision": choice.record(), "device": str(device)}
     if not stopped:
         final = out / "adapted.pt"
         save_checkpoint(final, teacher, rotation=r, rotation0=r0, reference_bone_mm=bone_mm,
                         cams=list(cfg.cams), pairs_fingerprint=pairs_fingerprint(pairs), n_pairs=len(pairs),
-                        adapt_config=summary["config"], source_sha256=source_sha256, history=history)
+                        adapt_config=summary["config"], source_sha256=source_sha256, history=history,
+                        precision=choice.record())
         summary["checkpoint"] = str(final)
     (out / "log.json").write_text(json.dumps({**summary, "steps": steps_log}, indent=2) + "\n")
     if history:

@@ -132,22 +132,26 @@ def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
 
 @torch.no_grad()
 def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
-                  batch_size: int = 64, cameras: list[str] | None = None) -> dict[str, CameraPredictions]:
-    """Predict every crop of a split once, grouped by camera. Left hands are mirrored into
-    the network by the loader; predictions and labels are mirrored back to the true camera
-    frame here, so pairs can be related by the rig's rotation."""
+                  batch_size: int = 64, cameras: list[str] | None = None,
+                  device: str = "cpu") -> dict[str, CameraPredictions]:
+    """Predict every crop of a split once (fp32, on `device`: cpu, cuda, cuda:N), grouped
+    by camera. Left hands are mirrored into the network by the loader; predictions and
+    labels are mirrored back to the true camera frame here, so pairs can be related by the
+    rig's rotation."""
     from adapter.data.datasets import SingleViewDataset
+    from adapter.runtime import resolve_device
 
+    dev = resolve_device(device)
     ds = SingleViewDataset(root, split, mirror_left=True, cameras=cameras)
-    model.eval()
+    model.eval().to(dev)
     rows: dict[str, list] = {}
     for start in tqdm(range(0, len(ds), batch_size), desc=f"predict {Path(root).name}/{split}", leave=False):
         items = [ds[i] for i in range(start, min(start + batch_size, len(ds)))]
-        x = torch.stack([torch.as_tensor(it["image"]) for it in items])
+        x = torch.stack([torch.as_tensor(it["image"]) for it in items]).to(dev)
         out = model(x)
-        joints = wrist_align(out.joints.double().numpy())
-        uv_crop = heatmap_to_crop(out.peaks.double().numpy())
-        for k, (it, j, c, uv) in enumerate(zip(items, joints, out.confidence.double().numpy(), uv_crop)):
+        joints = wrist_align(out.joints.double().cpu().numpy())
+        uv_crop = heatmap_to_crop(out.peaks.double().cpu().numpy())
+        for k, (it, j, c, uv) in enumerate(zip(items, joints, out.confidence.double().cpu().numpy(), uv_crop)):
             row = int(ds.rows[start + k])
             gt = np.asarray(it["joints"], dtype=np.float64)
             if it.get("mirrored", False):
@@ -189,11 +193,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="test")
     p.add_argument("--out", type=Path, required=True, help="output path without extension (.json, .md)")
     p.add_argument("--title", default=None)
+    p.add_argument("--device", default="cpu", help="where to predict: cpu, cuda, cuda:N (default: %(default)s)")
     a = p.parse_args(argv)
+    from adapter.runtime import resolve_device
+
+    resolve_device(a.device)  # an unavailable device is refused before the model and data are read
     model, payload = load_checkpoint(a.checkpoint)
     reports = {}
     for root in a.data:
-        reports[Path(root).name] = evaluate_predictions(predict_split(model, root, a.split))
+        reports[Path(root).name] = evaluate_predictions(predict_split(model, root, a.split, device=a.device))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     record = {"checkpoint": str(a.checkpoint), "split": a.split, "trunk": model.cfg.trunk, "reports": reports}
     a.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, adapt, config_record, stored_config
+from adapter.adapt import AdaptConfig, adapt, config_record, settings_differ, stored_config
 from adapter.checkpoint import file_sha256, load_checkpoint
 from adapter.cli import add_config_arguments, config_from_args
 from adapter.errors import StaleStateError
@@ -60,12 +60,13 @@ def pair_name(a: str, b: str) -> str:
 
 
 def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict, source_sha256: str) -> bool:
-    """Whether a finished cell is the very adaptation asked for (its output folder aside):
-    same cell, same settings and the same pre-trained bytes (a cell without a recorded hash
-    is never reused: its model file may have been replaced since)."""
-    strip = lambda c: {k: v for k, v in stored_config(c).items() if k != "out"}  # noqa: E731
+    """Whether a finished cell is the very adaptation asked for (its output folder, device
+    and compilation aside): same cell, same settings (precision "auto" matches the one the
+    cell ran with) and the same pre-trained bytes (a cell without a recorded hash is never
+    reused: its model file may have been replaced since)."""
     return (cell["setting"], cell["headset"], cell["pair"]) == (setting, headset, pair) and \
-        strip(cell["config"]) == strip(config) and cell.get("source_sha256") == source_sha256
+        not settings_differ(stored_config(cell["config"]), config, ("out",)) and \
+        cell.get("source_sha256") == source_sha256
 
 
 def find_reusable(dirs: list[Path], setting: str, headset: str, pair: str, config: dict,
@@ -82,7 +83,7 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     t0 = time.perf_counter()
     checkpoint, root, cams = cfg.checkpoint, cfg.data, cfg.cams
     model, _ = load_checkpoint(checkpoint)
-    preds = predict_split(model, root, "test", cameras=list(cams))
+    preds = predict_split(model, root, "test", cameras=list(cams), device=cfg.device)
     before = evaluate_pair(preds[cams[0]], preds[cams[1]])
     try:
         summary = adapt(cfg, resume=True)
@@ -92,7 +93,7 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     if not summary["finished"]:
         raise KeyboardInterrupt("adaptation interrupted")
     adapted, payload = load_checkpoint(summary["checkpoint"])
-    preds = predict_split(adapted, root, "test", cameras=list(cams))
+    preds = predict_split(adapted, root, "test", cameras=list(cams), device=cfg.device)
     after = evaluate_pair(preds[cams[0]], preds[cams[1]], r_learned=payload["rotation"].numpy())
     cell = {"setting": setting, "headset": Path(root).name, "pair": pair_name(*cams), "variant": variant,
             "baseline": before, "s2dhand": after, "adapt_seconds": summary["adapt_seconds"],

@@ -3,10 +3,12 @@
     python -m adapter pretrain --data data/source --out runs/pretrain_source [--epochs 10]
 
 Supervised DetNet loss, Adam (lr 1e-3, the paper's), linear warm-up then cosine decay,
-augmentation (adapter.augment), bf16 autocast by default: on a CPU with native bf16 (AMX)
-it measured the same loss per step at 2.2x the speed of fp32 (README, bench.bench_precision);
-on a CPU without it, bf16 is emulated and slower than fp32, so pass `--no-bf16` there (it is
-not detected). The crops are decoded once into memory (20k crops = 1 GB as uint8).
+augmentation (adapter.augment). `--precision auto` (the default) keeps fp32 on a CPU without
+native bf16 (there bf16 autocast is emulated and several times slower) and times both on the
+first batch where bf16 is native (on AMX it measured the same loss per step at 2.2x the speed
+of fp32: README, bench.bench_precision); `--compile` compiles the step's forward and loss
+(adapter.runtime; bench.bench_train_step measures both); `--device cuda` trains on a GPU.
+The crops are decoded once into memory (20k crops = 1 GB as uint8).
 Checkpoints (`last.pt`) carry the full configuration and the optimiser, scheduler and
 progress, are written atomically every epoch (every `--save-every` steps too) and on
 SIGTERM/SIGINT, and `--resume` continues bit for bit: each step's random draws are a
@@ -31,7 +33,9 @@ from adapter.augment import AugmentConfig, augment_batch, batch_generator
 from adapter.checkpoint import load_checkpoint, save_checkpoint
 from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.detnet import build_detnet
-from adapter.loss import detnet_loss, make_targets
+from adapter.loss import LossTerms, Targets, make_targets
+from adapter.runtime import PRECISIONS, choose_precision, legacy_precision, maybe_compile, precision_trial, \
+    resolve_device, resumed_precision, step_loss
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch, stop_on_signal
 from handpose.geometry import bone_length
 
@@ -52,7 +56,11 @@ class PretrainConfig:
     lr: float = setting(1e-3, "Adam learning rate after the warm-up")
     warmup_steps: int = setting(100, "steps of linear warm-up")
     final_lr_fraction: float = setting(0.05, "the cosine decay ends at this fraction of --lr")
-    bf16: bool = setting(True, "bf16 autocast (--no-bf16: fp32, faster on CPUs without native bf16)")
+    precision: str = setting("auto", "fp32, bf16 autocast, or auto: fp32 where bf16 is not native, else "
+                             "the faster of the two on the first batch whose loss matches (adapter.runtime)",
+                             choices=PRECISIONS)
+    device: str = setting("cpu", "where to train: cpu, cuda, cuda:N")
+    compile: bool = setting(False, "torch.compile the step's forward and loss (about a minute to compile)")
     augment: bool = setting(True, "augmentation (the --aug-* settings)")
     seed: int = setting(0, "seed of the initialisation, batch order and augmentation")
     limit: int = setting(0, "use only the first N crops (0: all); for tests and quick looks")
@@ -116,6 +124,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     """Train; returns the summary (also written to <out>/summary.json). The final model is
     <out>/detnet_<trunk>.pt, the resumable state <out>/last.pt."""
     out = Path(cfg.out)
+    device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     crops = crops if crops is not None else load_crops(cfg.data, cfg.split, cfg.limit)
@@ -124,34 +133,50 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     bone_mm = float(np.median(bone_length(crops.joints.numpy())))
 
     torch.manual_seed(cfg.seed)
-    # channels_last: measured 25% faster for bf16 convolutions on this CPU (oneDNN/AMX).
+    # channels_last: 25% faster bf16 convolutions with AMX, and faster fp32 on AVX2 (runtime.step_loss)
     model = load_checkpoint(cfg.init, trunk=cfg.trunk)[0] if cfg.init else build_detnet(cfg.trunk)
-    model = model.train().to(memory_format=torch.channels_last)
+    model = model.train().to(device=device, memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     total = per_epoch * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.final_lr_fraction))
     start_epoch, start_step, history, elapsed, partial = 0, 0, [], 0.0, []
+    choice = None
     last = out / "last.pt"
     if resume and last.exists():
         model, payload = load_checkpoint(last, trunk=cfg.trunk)
-        model.train().to(memory_format=torch.channels_last)
+        model.train().to(device=device, memory_format=torch.channels_last)
+        if cfg.precision == "auto":  # a resumed run keeps what it chose
+            choice = resumed_precision(payload, legacy_precision(payload["pretrain_config"])["precision"])
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         # Scheduler first: its constructor rewrites the group's lr, which the optimizer's
         # saved state then puts back to the value the interrupted run would have used.
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.final_lr_fraction))
-        opt.load_state_dict(payload["optimizer"])
+        opt.load_state_dict(payload["optimizer"])  # (moves the state to the parameters' device)
         sched.load_state_dict(payload["scheduler"])
         start_epoch, start_step = payload["epoch"], payload["step"]
         history, elapsed = payload["history"], payload["elapsed_s"]
         partial = payload.get("epoch_losses", [])
         print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
 
+    def first_batch_loss(m: torch.nn.Module, precision: str) -> torch.Tensor:  # what --precision auto times
+        x, uv, joints = crops.batch(epoch_batches(len(crops), cfg.batch_size, cfg.seed, 0)[0])
+        return step_loss(m, x.to(device), make_targets(joints.to(device), uv.to(device)), device, precision).total
+
+    if choice is None:
+        choice = choose_precision(cfg.precision, device, lambda: precision_trial(model, first_batch_loss, device))
+    precision = choice.precision
+
+    def forward(x: torch.Tensor, targets: Targets) -> LossTerms:
+        return step_loss(model, x, targets, device, precision)
+
+    forward = maybe_compile(forward, cfg.compile)
+
     def save(epoch: int, step: int, epoch_losses: list, elapsed: float) -> None:
         save_checkpoint(last, model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         epoch=epoch, step=step, history=history, elapsed_s=elapsed,
-                        epoch_losses=epoch_losses,
+                        epoch_losses=epoch_losses, precision=choice.record(),
                         reference_bone_mm=bone_mm, pretrain_config=json.loads(json.dumps(asdict(cfg))))
 
     out.mkdir(parents=True, exist_ok=True)
@@ -162,10 +187,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         x, uv, joints = crops.batch(index)
         if cfg.augment:
             x, uv, joints = augment_batch(x, uv, joints, g, cfg.augmentation)
-        targets = make_targets(joints, uv)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred = model(x.contiguous(memory_format=torch.channels_last))
-        terms = detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets)
+        targets = make_targets(joints.to(device), uv.to(device))
+        terms = forward(x.to(device), targets)
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         opt.step()
@@ -185,16 +208,17 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         save(epoch, step, epoch_losses.get(epoch, []) if step else [], elapsed)
 
     print(f"pretrain: {len(crops)} crops, {cfg.trunk} trunk, {cfg.epochs} epochs x {per_epoch} "
-          f"steps of {cfg.batch_size}, lr {cfg.lr}, bf16 {cfg.bf16}, augment {cfg.augment}, "
-          f"threads {torch.get_num_threads()}")
+          f"steps of {cfg.batch_size}, lr {cfg.lr}, {precision} ({choice.reason}), augment {cfg.augment}, "
+          f"{device}, compile {cfg.compile}, threads {torch.get_num_threads()}")
     schedule = Schedule.of(cfg, len(crops), start_epoch, start_step)
     stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save_state, elapsed, last)
     summary = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(crops), "history": history,
-               "train_seconds": elapsed, "reference_bone_mm": bone_mm, "finished": not stopped}
+               "train_seconds": elapsed, "reference_bone_mm": bone_mm, "finished": not stopped,
+               "precision": choice.record(), "device": str(device)}
     if not stopped:
         final = out / f"detnet_{cfg.trunk}.pt"
         save_checkpoint(final, model, reference_bone_mm=bone_mm, history=history,
-                        pretrain_config=summary["config"], train_seconds=elapsed)
+                        pretrain_config=summary["config"], train_seconds=elapsed, precision=choice.record())
         summary["checkpoint"] = str(final)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if history:

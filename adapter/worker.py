@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adapter.runtime import legacy_precision
 from handpose.bundle import read_manifest, verify_bundle, write_check
 from service import jobs as J
 from service.jobs import Job, JobStore
@@ -48,16 +49,6 @@ class JobFailed(RuntimeError):
     def __init__(self, code: str, message: str):
         super().__init__(message)
         self.code = code
-
-
-def native_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX): elsewhere autocast to
-    bf16 is emulated and measured 130-160 s per step at the paper's batch, so jobs run fp32."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def _cancel_watch(store: JobStore, job_id: str, stop: threading.Event, poll_s: float = 0.5) -> None:
@@ -137,7 +128,9 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
     train = PairSet(pairs.images1[ti], pairs.images2[ti], pairs.frames[train_idx])
     if settings.get("beta") == "inf":
         settings["beta"] = float("inf")
-    settings.setdefault("bf16", native_bf16())
+    # precision: AdaptConfig's "auto" (fp32 where bf16 is not native: emulated there, 130-160 s
+    # a step at the paper's batch); a job that still sends the old `bf16` bool gets that
+    settings = legacy_precision(settings)
     settings.setdefault("n_init", len(train))
     from dataclasses import fields
 

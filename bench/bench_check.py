@@ -37,7 +37,7 @@ def tiny_adapt(data: str, cams: tuple[str, str], out: Path, limit: int, batch: i
 
     if not (out / "adapted.pt").exists():
         adapt(AdaptConfig(checkpoint=str(PRETRAINED), data=data, cams=cams, out=str(out), epochs=1,
-                          batch_size=batch, limit=limit, n_init=limit, bf16=False), resume=True)
+                          batch_size=batch, limit=limit, n_init=limit, precision="fp32"), resume=True)
     return out / "adapted.pt"
 
 
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def r0_of(ckpt: Path) -> np.ndarray:
         model, _ = load_checkpoint(ckpt)
-        return initial_rotation_from(model, adapt_pairs, len(adapt_pairs), bf16=False).double().numpy()
+        return initial_rotation_from(model, adapt_pairs, len(adapt_pairs), "fp32").double().numpy()
 
     def evaluate(ckpt: Path, r: np.ndarray) -> dict:
         model, payload = load_checkpoint(ckpt)

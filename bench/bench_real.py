@@ -80,7 +80,7 @@ def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_siz
             continue
         cmd = [sys.executable, "-m", "adapter", "adapt", "--checkpoint", SHIPPED[model],
                "--data", str(folder.relative_to(ROOT)), "--out", str(out.relative_to(ROOT)),
-               "--epochs", str(epochs), "--batch-size", str(batch_size), "--no-bf16", "--resume"]
+               "--epochs", str(epochs), "--batch-size", str(batch_size), "--precision", "fp32", "--resume"]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}).returncode
@@ -282,6 +282,7 @@ def _mean(rows: list[dict]) -> dict:
 def evaluate_all() -> int:
     from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
         triangulated_reference
+    from adapter.runtime import legacy_precision
 
     t0 = time.perf_counter()
     capture = load_capture()
@@ -327,7 +328,8 @@ def evaluate_all() -> int:
                 before, after = rows[f"shipped {src}"], rows[f"adapted {src}"]
                 cfg = log["config"]
                 adaptation[f"{key} ({src})"] = {
-                    "epochs": cfg["epochs"], "batch_size": cfg["batch_size"], "bf16": cfg["bf16"],
+                    "epochs": cfg["epochs"], "batch_size": cfg["batch_size"],
+                    "precision": legacy_precision(cfg)["precision"],
                     "pairs": log["pairs"], "steps_per_epoch": log["pairs"] // cfg["batch_size"],
                     "minutes": log["adapt_seconds"] / 60.0,
                     "mono_m_before": before["mono_m"], "mono_m_after": after["mono_m"],

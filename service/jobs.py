@@ -412,7 +412,8 @@ SETTINGS = {
     "epochs": _int(1), "limit": _int(0), "batch_size": _int(1), "n_init": _int(1), "lr": _num(0.0, 1.0, True),
     "alpha": _num(0.0, 1.0), "beta": _num(0.0, float("inf"), True), "use_abm": lambda v: isinstance(v, bool),
     "use_rgr": lambda v: isinstance(v, bool), "rgr_iters": _int(1), "scale": lambda v: v in ("rms", "lsq", "bone"),
-    "weight_3d": lambda v: v in ("teacher", "peak", "label"), "bf16": lambda v: isinstance(v, bool),
+    "weight_3d": lambda v: v in ("teacher", "peak", "label"), "precision": lambda v: v in ("fp32", "bf16", "auto"),
+    "bf16": lambda v: isinstance(v, bool),  # the old form of precision (true: bf16, false: fp32)
     "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
 }
 

@@ -10,8 +10,9 @@ from pathlib import Path
 from adapter.paths import BUNDLES_DIR, REPO_ROOT
 from service.jobs import Job, JobStore
 
-# Tiny and fp32 (the bf16 default is emulated on CPUs without native bf16, 130-160 s a step).
-TINY = {"epochs": 1, "batch_size": 2, "limit": 4, "n_init": 4, "bf16": False, "rgr_iters": 5}
+# Tiny and fp32 (bf16 is emulated on CPUs without native bf16, 130-160 s a step; fixed, not
+# "auto", so every machine computes the same).
+TINY = {"epochs": 1, "batch_size": 2, "limit": 4, "n_init": 4, "precision": "fp32", "rgr_iters": 5}
 
 
 def shipped_bundle() -> Path:

@@ -62,7 +62,7 @@ def tiny_config(tmp: Path, **kw):
     from adapter.adapt import AdaptConfig
 
     base = dict(checkpoint=str(tmp / "seed0.pt"), data="in-memory", out=str(tmp / "run"), epochs=2,
-                batch_size=4, n_init=8, rgr_iters=3, bf16=False, seed=0,
+                batch_size=4, n_init=8, rgr_iters=3, precision="fp32", seed=0,
                 rotation_momentum=0.9)  # R moves visibly in 4 steps
     return AdaptConfig(**{**base, **kw})
 
@@ -104,7 +104,12 @@ def _assert_same(got, want, where: str = "log") -> None:
 
 
 def test_the_adaptation_log_for_a_fixed_seed_is_the_recorded_one(tmp_path):
+    from adapter.runtime import legacy_precision
+
     want = json.loads(FIXTURE.read_text())
+    # recorded with the old `bf16: false`, the fp32 path it stands for today
+    want["config"] = legacy_precision(want["config"])
+    assert want["config"]["precision"] == "fp32"
     got = run_tiny(tmp_path)
     assert len(want["steps"]) == 4 and want["finished"]
     _assert_same(got, want)

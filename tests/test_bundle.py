@@ -162,7 +162,7 @@ def _tiny_adapted(tmp_path: Path) -> Path:
 
     data = generated_headset(tmp_path / "h", frames=4, split="adapt")
     cfg = AdaptConfig(checkpoint=str(DEFAULT_CHECKPOINT), data=str(data), split="adapt", out=str(tmp_path / "run"),
-                      epochs=1, batch_size=2, n_init=4, rgr_iters=2, bf16=False)
+                      epochs=1, batch_size=2, n_init=4, rgr_iters=2, precision="fp32")
     summary = adapt(cfg)
     return Path(summary["checkpoint"])
 

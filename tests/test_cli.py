@@ -91,12 +91,12 @@ def test_adaptation_settings_reach_the_run_from_the_command_line(tmp_path):
     model = seed0_model(tmp_path / "model.pt")
     run = tmp_path / "run"
     assert adapter_cli(["adapt", "--checkpoint", str(model), "--data", str(pairs), "--out", str(run),
-                        "--batch-size", "4", "--n-init", "8", "--rgr-iters", "2", "--no-bf16", "--no-abm",
+                        "--batch-size", "4", "--n-init", "8", "--rgr-iters", "2", "--precision", "fp32", "--no-abm",
                         "--teacher-momentum", "0", "--rotation-momentum", "0.5", "--loss-heatmap", "0",
                         "--loss-delta", "0", "--stop-after", "1"]) == 130  # stopped, resumable
     log = json.loads((run / "log.json").read_text())
     cfg = log["config"]
-    assert (cfg["teacher_momentum"], cfg["rotation_momentum"], cfg["use_abm"], cfg["bf16"]) == (0.0, 0.5, False, False)
+    assert (cfg["teacher_momentum"], cfg["rotation_momentum"], cfg["use_abm"], cfg["precision"]) == (0.0, 0.5, False, "fp32")
     assert (cfg["loss_heatmap"], cfg["loss_delta"], cfg["loss_location"]) == (0.0, 0.0, 10.0)
     step = log["steps"][0]
     assert step["heatmap"] > 0 and step["loss"] == pytest.approx(10.0 * step["location"], rel=1e-6)
@@ -111,7 +111,7 @@ def test_pretraining_settings_reach_the_run_from_the_command_line(tmp_path):
     from test_pretrain import dot_crops
 
     cfg, resume = parse_args(["--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "16",
-                              "--warmup-steps", "1", "--no-bf16", "--final-lr-fraction", "0.5",
+                              "--warmup-steps", "1", "--precision", "fp32", "--final-lr-fraction", "0.5",
                               "--aug-rotation-deg", "5", "--aug-zoom", "0.9", "1.1", "--resume"])
     assert resume and cfg.augmentation.rotation_deg == 5.0 and cfg.augmentation.zoom == (0.9, 1.1)
     assert cfg.augmentation.shift_px == 10.0  # the rest keep their defaults
@@ -164,7 +164,7 @@ def test_unusable_pairs_are_skipped_and_counted_up_to_the_limit(tmp_path, capsys
     (pairs / "view2" / "005.png").write_bytes(b"\x89PNG truncated")
     model = seed0_model(tmp_path / "model.pt")
     common = ["adapt", "--checkpoint", str(model), "--data", str(pairs), "--batch-size", "4", "--n-init", "8",
-              "--rgr-iters", "2", "--no-bf16", "--stop-after", "1"]
+              "--rgr-iters", "2", "--precision", "fp32", "--stop-after", "1"]
     assert adapter_cli([*common, "--out", str(tmp_path / "run")]) == 130
     log = json.loads((tmp_path / "run" / "log.json").read_text())
     assert log["pairs"] == 19 and [p["name"] for p in log["skipped_pairs"]] == ["005"]

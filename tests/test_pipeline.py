@@ -27,7 +27,7 @@ def tiny_sets(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_model(tiny_sets):
     summary = pretrain(PretrainConfig(data=(str(tiny_sets / "source"),), out=str(tiny_sets / "pre"),
-                                      epochs=1, batch_size=8, warmup_steps=1, bf16=False))
+                                      epochs=1, batch_size=8, warmup_steps=1, precision="fp32"))
     return Path(summary["checkpoint"])
 
 
@@ -73,7 +73,7 @@ def test_adaptation_on_unlabeled_pairs_lowers_the_pseudo_label_loss(tiny_sets, t
 
     folder = _pairs_without_labels(tiny_sets, tmp_path / "pairs")
     cfg = AdaptConfig(checkpoint=str(tiny_model), data=str(folder), out=str(tmp_path / "run"),
-                      epochs=2, batch_size=8, n_init=1000, bf16=False, rgr_iters=5)
+                      epochs=2, batch_size=8, n_init=1000, precision="fp32", rgr_iters=5)
     summary = adapt(cfg)
     assert summary["finished"] and summary["pairs"] == 30
     first, last = summary["history"][0]["loss"], summary["history"][-1]["loss"]
@@ -89,7 +89,7 @@ def test_weight_3d_changes_where_the_3d_targets_count(tiny_sets, tiny_model, tmp
 
     pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"))
     base = dict(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
-                epochs=1, batch_size=8, bf16=False, rgr_iters=3, stop_after=1)
+                epochs=1, batch_size=8, precision="fp32", rgr_iters=3, stop_after=1)
     first = {}
     for kind in ("teacher", "peak"):
         adapt(AdaptConfig(out=str(tmp_path / kind), weight_3d=kind, **base), pairs=pairs)
@@ -122,7 +122,7 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
 
     pairs = load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"), limit=16)
     base = dict(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
-                epochs=2, batch_size=8, bf16=False, rgr_iters=3)
+                epochs=2, batch_size=8, precision="fp32", rgr_iters=3)
     full = adapt(AdaptConfig(out=str(tmp_path / "a"), **base), pairs=pairs)
     part = adapt(AdaptConfig(out=str(tmp_path / "b"), stop_after=3, **base), pairs=pairs)  # mid-epoch 2
     assert not part["finished"]
@@ -134,8 +134,8 @@ def test_adaptation_resumes_bit_for_bit(tiny_sets, tiny_model, tmp_path):
     assert torch.equal(pa["rotation"], pb["rotation"])
 
 
-# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
-# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--precision fp32): the
+# same on every machine (auto would time bf16 where it is native; emulated, it is minutes a step).
 @pytest.mark.slow
 def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_model, tmp_path, capsys):
     """A retrained model saved under the old name must not pick up the old run's state (it
@@ -149,7 +149,7 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     model = tmp_path / "model.pt"
     shutil.copy(tiny_model, model)
     base = dict(checkpoint=str(model), data=str(tiny_sets / "h1"), cams=("top_left", "bottom_left"),
-                out=str(tmp_path / "run"), epochs=1, batch_size=8, bf16=False, rgr_iters=3)
+                out=str(tmp_path / "run"), epochs=1, batch_size=8, precision="fp32", rgr_iters=3)
     done = adapt(AdaptConfig(**base), pairs=pairs)
     assert done["finished"] and len(done["source_sha256"]) == 64
     with pytest.raises(StaleStateError, match="other settings .*alpha"):
@@ -161,7 +161,7 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     # the runner starts such a cell afresh instead of reporting the old model's result
     args = ["table2", "--pretrained", f"cross={model}", "--data", str(tiny_sets / "h1"), "--out",
             str(tmp_path / "t2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
-            "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
+            "--limit", "8", "--pairs", "top_left-bottom_right", "--precision", "fp32"]
     assert experiments_cli(args) == 0
     (tmp_path / "t2" / "cells" / "cross_h1_top_left-bottom_right.json").unlink()
     model.write_bytes(model.read_bytes() + b"\0")
@@ -170,15 +170,15 @@ def test_resume_refuses_a_state_from_another_model_or_config(tiny_sets, tiny_mod
     assert "starting afresh" in capsys.readouterr().out
 
 
-# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
-# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--precision fp32): the
+# same on every machine (auto would time bf16 where it is native; emulated, it is minutes a step).
 @pytest.mark.slow
 def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     args = ["table2", "--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"),
             "--out", str(tmp_path / "table2"), "--work", str(tmp_path / "work"), "--epochs", "1", "--batch-size", "8",
-            "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
+            "--limit", "8", "--pairs", "top_left-bottom_right", "--precision", "fp32"]
     assert experiments_cli(args) == 0
     cells = json.loads((tmp_path / "table2.json").read_text())
     assert len(cells) == 1 and cells[0]["pair"] == "top_left-bottom_right"
@@ -189,14 +189,14 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     assert "done, skipped" in capsys.readouterr().out
 
 
-# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--no-bf16), since the
-# runner's bf16 default is emulated, minutes a step, on CPUs without native bf16.
+# The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--precision fp32): the
+# same on every machine (auto would time bf16 where it is native; emulated, it is minutes a step).
 @pytest.mark.slow
 def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_path, capsys):
     from adapter.experiments import main as experiments_cli
 
     common = ["--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"), "--work", str(tmp_path / "work"),
-              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right", "--no-bf16"]
+              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right", "--precision", "fp32"]
     assert experiments_cli(["table2", "--out", str(tmp_path / "table2"), *common]) == 0
     assert experiments_cli(["table3", "--out", str(tmp_path / "table3"), *common, "--variants", "both", "none",
                             "--reuse", str(tmp_path / "table2" / "cells")]) == 0
@@ -243,7 +243,7 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
     monkeypatch.setattr(A, "detnet_loss", loss_with_one_inf)
     summary = A.adapt(A.AdaptConfig(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"),
                                     cams=("top_left", "bottom_left"), out=str(tmp_path / "run"), epochs=1,
-                                    batch_size=8, bf16=False, rgr_iters=3), pairs=pairs)
+                                    batch_size=8, precision="fp32", rgr_iters=3), pairs=pairs)
     assert summary["finished"] and summary["history"][0]["skipped_steps"] == 1
     assert np.isfinite(summary["history"][0]["loss"])
     steps = json.loads((tmp_path / "run" / "log.json").read_text())["steps"]
@@ -284,7 +284,7 @@ def test_the_in_domain_diagnosis_changes_settings_not_code(tiny_sets, tiny_model
     assert result["baseline"]["frames"] == 10 and "dual_m_learned_r" in result["s2dhand"]
     log = json.loads((tmp_path / "work" / name / "log.json").read_text())
     c = log["config"]
-    assert (c["freeze_bn"], c["bone_norm"], c["loss_heatmap"], c["bf16"]) == (True, False, 0.0, False)
+    assert (c["freeze_bn"], c["bone_norm"], c["loss_heatmap"], c["precision"]) == (True, False, 0.0, "fp32")
     p = predict_split(load_checkpoint(tiny_model)[0], tiny_sets / "h1", "test", cameras=cams)
     np.testing.assert_allclose(log["rotation0"], true_rotation(p[cams[0]], p[cams[1]]), atol=1e-12)
     # BatchNorm frozen: the student never updates its statistics; the teacher's average of

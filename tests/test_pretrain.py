@@ -22,7 +22,7 @@ def dot_crops(n: int = 64, seed: int = 0) -> CropSet:
 
 
 def _cfg(tmp_path, **kw) -> PretrainConfig:
-    base = dict(out=str(tmp_path / "run"), epochs=2, batch_size=16, warmup_steps=2, bf16=False, seed=3)
+    base = dict(out=str(tmp_path / "run"), epochs=2, batch_size=16, warmup_steps=2, precision="fp32", seed=3)
     base.update(kw)
     return PretrainConfig(**base)
 
