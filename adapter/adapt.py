@@ -47,8 +47,6 @@ from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, cell_gaussian
 from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
 from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
     precision_trial, resolve_device, resumed_precision, step_loss
-from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
-    precision_trial, resolve_device, resumed_precision, step_loss
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch
 from handpose.geometry import rotation_angle
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
@@ -107,6 +105,8 @@ class AdaptConfig:
                              choices=PRECISIONS)
     device: str = setting("cpu", "where to adapt: cpu, cuda, cuda:N")
     compile: bool = setting(False, "torch.compile the student's forward and loss (about a minute to compile)")
+    threads: int = setting(0, "torch intra-op threads (0: torch's default, one per core; on a shared, busy "
+                           "machine 1 was faster: docs/results/train_speed.md)")
     seed: int = setting(0, "seed of the batch order and of everything random")
     stop_after: int = setting(0, "end this invocation after N steps with a resumable state (0: never)")
     save_every: int = setting(0, "also save the resumable state every N steps of an epoch (0: at epoch ends)")
@@ -120,7 +120,7 @@ class AdaptConfig:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.beta > 0:
             raise ConfigError(f"beta must be > 0 (1, 2.718... or inf), got {self.beta}")
-        for name in ("epochs", "n_init", "limit", "rgr_iters", "stop_after", "save_every"):
+        for name in ("epochs", "n_init", "limit", "rgr_iters", "stop_after", "save_every", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size < 1:
@@ -141,12 +141,12 @@ def config_record(cfg: AdaptConfig) -> dict:
 
 # Settings added after runs were first recorded; their defaults are how every run behaved before.
 _ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
-          "max_skipped", "device", "compile")
+          "max_skipped", "device", "compile", "threads")
 _BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")
 # Settings that change where and how fast a run computes, not what: a run may resume elsewhere.
-_HOW_RUN = ("device", "compile")
+_HOW_RUN = ("device", "compile", "threads")
 
 
 def stored_config(record: dict) -> dict:
@@ -314,6 +314,8 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     step with its log entry plus steps_per_epoch and epochs (the job worker records progress)."""
     out = Path(cfg.out)
     device = resolve_device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit, cfg.max_skipped)
     per_epoch = steps_per_epoch(len(pairs), cfg.batch_size, "pairs")
     torch.manual_seed(cfg.seed)

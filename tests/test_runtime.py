@@ -107,6 +107,7 @@ def test_auto_without_native_bf16_keeps_fp32_without_timing():
         choose_precision("fp16", CPU, never)
 
 
+@pytest.mark.slow  # emulated bf16 passes on this CPU: ~15 s under load
 def test_the_precision_trial_leaves_the_model_and_the_random_state_alone():
     model = tiny_detnet().train()
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -129,13 +130,13 @@ def test_old_bf16_records_map_to_precision():
     assert legacy_precision({"bf16": False}) == {"precision": "fp32"}
     assert legacy_precision({"precision": "auto"}) == {"precision": "auto"}
     old = {k: v for k, v in config_record(AdaptConfig(precision="fp32")).items()
-           if k not in ("precision", "device", "compile")}
+           if k not in ("precision", "device", "compile", "threads")}
     old["bf16"] = False  # a record written before precision replaced bf16
     assert stored_config(old) == config_record(AdaptConfig(precision="fp32"))
     # "auto" resumes whatever the stored run chose; a different fixed precision is another run
     assert settings_differ(stored_config(old), config_record(AdaptConfig())) == []
     assert settings_differ(stored_config(old), config_record(AdaptConfig(precision="bf16"))) == ["precision"]
-    assert settings_differ(stored_config(old), config_record(AdaptConfig(device="cuda", compile=True))) == []
+    assert settings_differ(stored_config(old), config_record(AdaptConfig(device="cuda", compile=True, threads=1))) == []
 
 
 def test_pretrain_records_the_precision_auto_chose_and_trains_as_that_precision(tmp_path):
