@@ -1,4 +1,5 @@
 """bf16 autocast vs fp32 for pre-training the light trunk: speed and accuracy, side by side.
+(The step's time per part, with channels_last, compile and threads: bench.bench_train_step.)
 
     .venv/bin/python -m bench.bench_precision --data data/source --steps 150
 
@@ -20,10 +21,13 @@ import torch
 
 from adapter.augment import augment_batch, batch_generator
 from adapter.detnet import build_detnet
-from adapter.loss import detnet_loss, make_targets
+from adapter.loss import make_targets
 from adapter.pretrain import epoch_batches, load_crops
+from adapter.runtime import autocast, step_loss
 from bench.common import machine, print_table, write_json
 from handpose.metrics import joint_errors
+
+CPU = torch.device("cpu")
 
 
 def main() -> None:
@@ -42,7 +46,7 @@ def main() -> None:
     init = build_detnet("light")
     runs = {}
     for name in ("fp32", "bf16"):
-        model = copy.deepcopy(init).train()
+        model = copy.deepcopy(init).train().to(memory_format=torch.channels_last)
         runs[name] = {"model": model, "opt": torch.optim.Adam(model.parameters(), lr=1e-3),
                       "losses": [], "block_ips": []}
     batches = [b for e in range(100) for b in epoch_batches(len(train), a.batch_size, 0, e)][:a.steps]
@@ -51,10 +55,7 @@ def main() -> None:
             t0 = time.perf_counter()
             for step in range(start, min(start + a.block, a.steps)):
                 x, uv, joints = augment_batch(*train.batch(batches[step]), batch_generator(0, 0, step))
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=name == "bf16"):
-                    out = run["model"](x)
-                terms = detnet_loss(out.heatmaps.float(), out.delta.float(), out.location.float(),
-                                    make_targets(joints, uv))
+                terms = step_loss(run["model"], x, make_targets(joints, uv), CPU, name)  # pretrain's own
                 run["opt"].zero_grad(set_to_none=True)
                 terms.total.backward()
                 run["opt"].step()
@@ -71,7 +72,7 @@ def main() -> None:
             for s in range(0, len(test), 64):
                 idx = torch.arange(s, min(s + 64, len(test)))
                 x, _, joints = test.batch(idx)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=name == "bf16"):
+                with autocast(CPU, name):
                     out = run["model"](x)
                 errs.append(joint_errors(out.joints.double().numpy(), joints.double().numpy()))
         rows.append({"precision": name, "images_per_s": statistics.median(run["block_ips"]),

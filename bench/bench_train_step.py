@@ -103,7 +103,8 @@ class Runner:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="fewer steps and no batch-16 compile (a few minutes)")
+    p.add_argument("--quick", action="store_true", help="fewer steps, no 1-thread or batch-16 compile (a few "
+                   "minutes on a quiet machine)")
     p.add_argument("--data", default="", help="time on these crops (a data set root) instead of synthetic ones")
     p.add_argument("--rounds", type=int, default=4, help="rounds of --block timed steps per variant")
     p.add_argument("--block", type=int, default=2)
@@ -121,7 +122,8 @@ def main() -> None:
         variants.append(Variant("compiled channels_last", 32, compile=True))
     variants += [Variant("eager contiguous", 16, channels_last=False), Variant("eager channels_last", 16)]
     if not a.no_compile and not a.quick:
-        variants.append(Variant("compiled channels_last", 16, compile=True))
+        variants += [Variant("compiled channels_last, 1 thread", 32, compile=True, threads=1),
+                     Variant("compiled channels_last", 16, compile=True)]
     crops = load_crops((a.data,), "train", 512) if a.data else synthetic_crops(512)
     torch.manual_seed(0)
     init = build_detnet("light")

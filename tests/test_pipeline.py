@@ -233,14 +233,14 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
 
     pairs = A.load_pairs(str(tiny_sets / "h1"), "adapt", ("top_left", "bottom_left"), limit=16)
     calls = {"n": 0}
-    plain = A.detnet_loss
+    plain = A.step_loss  # the student's forward and loss (adapter.runtime)
 
     def loss_with_one_inf(*args, **kw):
         terms = plain(*args, **kw)
         calls["n"] += 1
         return terms._replace(total=terms.total * float("inf")) if calls["n"] == 2 else terms
 
-    monkeypatch.setattr(A, "detnet_loss", loss_with_one_inf)
+    monkeypatch.setattr(A, "step_loss", loss_with_one_inf)
     summary = A.adapt(A.AdaptConfig(checkpoint=str(tiny_model), data=str(tiny_sets / "h1"),
                                     cams=("top_left", "bottom_left"), out=str(tmp_path / "run"), epochs=1,
                                     batch_size=8, precision="fp32", rgr_iters=3), pairs=pairs)
