@@ -4,11 +4,11 @@ the device (`--device`, refused with a clear message where it is not there), the
 of the step's forward and loss (`--compile`).
 
 `--precision auto` keeps fp32 on a device without native bf16 (a CPU without AVX-512 BF16
-or AMX emulates bf16 autocast: measured 3-20x slower than fp32, bench.bench_train_step);
-where bf16 is native, it times a few forward + backward passes of each precision on copies
-of the model on the first batch and keeps the faster one whose loss matches fp32's
-(`choose_precision`). What it chose goes into the checkpoints and logs, and a resumed run
-keeps it.
+or AMX emulates bf16 autocast: 4.5x slower than fp32 on this project's Zen 2 machine,
+docs/results/train_speed.md); where bf16 is native, it times a few forward + backward
+passes of each precision on copies of the model on the first batch and keeps the faster one
+whose loss matches fp32's (`choose_precision`). What it chose goes into the checkpoints and
+logs, and a resumed run keeps it.
 """
 
 from __future__ import annotations
