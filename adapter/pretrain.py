@@ -33,9 +33,10 @@ from adapter.augment import AugmentConfig, augment_batch, batch_generator
 from adapter.checkpoint import load_checkpoint, save_checkpoint
 from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.detnet import build_detnet
-from adapter.loss import LossTerms, Targets, make_targets
-from adapter.runtime import PRECISIONS, choose_precision, legacy_precision, maybe_compile, precision_trial, \
-    resolve_device, resumed_precision, step_loss
+from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, detnet_loss, make_targets
+from adapter.probe import PooledProbe, probe_loss, trunk_features
+from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
+    precision_trial, resolve_device, resumed_precision, step_loss
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch, stop_on_signal
 from handpose.geometry import bone_length
 
@@ -69,7 +70,16 @@ class PretrainConfig:
     save_every: int = setting(0, "also save the resumable state every N steps of an epoch (0: at epoch ends)")
     init: str = setting("", "start from this checkpoint's weights (e.g. in-domain fine-tuning of the source "
                         "model); the optimiser and schedule start fresh; '': random")
+    loss_heatmap: float = setting(WEIGHTS.heatmap, "weight of the loss's heatmap term")
+    loss_delta: float = setting(WEIGHTS.delta, "weight of the delta (bone direction) term")
+    loss_location: float = setting(WEIGHTS.location, "weight of the location term")
+    probe_weight: float = setting(0.0, "also train adapter.probe's pooled-features joint regression on the "
+                                  "trunk, its loss times this (a diagnosis; 0: none)")
     augmentation: AugmentConfig = setting(default_factory=AugmentConfig, prefix="aug")
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location)
 
 
 @dataclass
@@ -136,7 +146,12 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     # channels_last: 25% faster bf16 convolutions with AMX, and faster fp32 on AVX2 (runtime.step_loss)
     model = load_checkpoint(cfg.init, trunk=cfg.trunk)[0] if cfg.init else build_detnet(cfg.trunk)
     model = model.train().to(device=device, memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    probe = PooledProbe.for_model(model).to(device).train() if cfg.probe_weight else None
+
+    def params() -> list[torch.nn.Parameter]:
+        return list(model.parameters()) + (list(probe.parameters()) if probe is not None else [])
+
+    opt = torch.optim.Adam(params(), lr=cfg.lr)
     total = per_epoch * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.final_lr_fraction))
@@ -148,7 +163,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         model.train().to(device=device, memory_format=torch.channels_last)
         if cfg.precision == "auto":  # a resumed run keeps what it chose
             choice = resumed_precision(payload, legacy_precision(payload["pretrain_config"])["precision"])
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        if probe is not None:
+            probe.load_state_dict(payload["probe"])
+        opt = torch.optim.Adam(params(), lr=cfg.lr)
         # Scheduler first: its constructor rewrites the group's lr, which the optimizer's
         # saved state then puts back to the value the interrupted run would have used.
         sched = torch.optim.lr_scheduler.LambdaLR(
@@ -162,22 +179,33 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
 
     def first_batch_loss(m: torch.nn.Module, precision: str) -> torch.Tensor:  # what --precision auto times
         x, uv, joints = crops.batch(epoch_batches(len(crops), cfg.batch_size, cfg.seed, 0)[0])
-        return step_loss(m, x.to(device), make_targets(joints.to(device), uv.to(device)), device, precision).total
+        return step_loss(m, x.to(device), make_targets(joints.to(device), uv.to(device)), device, precision,
+                         cfg.loss_weights).total
 
     if choice is None:
         choice = choose_precision(cfg.precision, device, lambda: precision_trial(model, first_batch_loss, device))
     precision = choice.precision
 
-    def forward(x: torch.Tensor, targets: Targets) -> LossTerms:
-        return step_loss(model, x, targets, device, precision)
+    def forward(x: torch.Tensor, targets: Targets) -> tuple[LossTerms, torch.Tensor | None]:
+        """The step's loss terms, and the probe's output where there is a probe (None else)."""
+        if probe is None:
+            return step_loss(model, x, targets, device, precision, cfg.loss_weights), None
+        with trunk_features(model) as features, autocast(device, precision):
+            pred = model(x.contiguous(memory_format=torch.channels_last))
+            probed = probe(features[0])
+        return detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets,
+                           cfg.loss_weights), probed
 
     forward = maybe_compile(forward, cfg.compile)
 
     def save(epoch: int, step: int, epoch_losses: list, elapsed: float) -> None:
         save_checkpoint(last, model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         epoch=epoch, step=step, history=history, elapsed_s=elapsed,
-                        epoch_losses=epoch_losses, precision=choice.record(),
+                        epoch_losses=epoch_losses, precision=choice.record(), **probe_state(),
                         reference_bone_mm=bone_mm, pretrain_config=json.loads(json.dumps(asdict(cfg))))
+
+    def probe_state() -> dict:
+        return {"probe": probe.state_dict()} if probe is not None else {}
 
     out.mkdir(parents=True, exist_ok=True)
     epoch_losses = {start_epoch: partial}  # the losses of an interrupted epoch come back with it
@@ -188,20 +216,25 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         if cfg.augment:
             x, uv, joints = augment_batch(x, uv, joints, g, cfg.augmentation)
         targets = make_targets(joints.to(device), uv.to(device))
-        terms = forward(x.to(device), targets)
+        terms, probed = forward(x.to(device), targets)
+        total, logged = terms.total, list(terms)
+        if probed is not None:
+            p_loss = probe_loss(probed, targets.location)
+            total, logged = total + cfg.probe_weight * p_loss, logged + [p_loss]
         opt.zero_grad(set_to_none=True)
-        terms.total.backward()
+        total.backward()
         opt.step()
         sched.step()
         losses = epoch_losses.setdefault(epoch, [])
-        losses.append([float(t.detach()) for t in terms])
+        losses.append([float(t.detach()) for t in logged])
         return {"loss": f"{np.mean([l[0] for l in losses[-50:]]):.3f}"}
 
     def end_epoch(epoch: int, seconds: float) -> None:
         losses = epoch_losses.pop(epoch, [])
-        mean = np.mean(losses, 0) if losses else np.full(4, np.nan)
+        mean = np.mean(losses, 0) if losses else np.full(5 if probe else 4, np.nan)
         history.append({"epoch": epoch + 1, "loss": float(mean[0]), "heatmap": float(mean[1]),
                         "delta": float(mean[2]), "location": float(mean[3]),
+                        **({"probe": float(mean[4])} if probe else {}),
                         "seconds": seconds, "lr": sched.get_last_lr()[0]})
 
     def save_state(epoch: int, step: int, elapsed: float) -> None:
@@ -218,7 +251,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     if not stopped:
         final = out / f"detnet_{cfg.trunk}.pt"
         save_checkpoint(final, model, reference_bone_mm=bone_mm, history=history,
-                        pretrain_config=summary["config"], train_seconds=elapsed, precision=choice.record())
+                        pretrain_config=summary["config"], train_seconds=elapsed, precision=choice.record(),
+                        **probe_state())
         summary["checkpoint"] = str(final)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if history:
