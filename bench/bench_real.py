@@ -122,7 +122,7 @@ def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_siz
             raise SystemExit(f"no model {model!r}: one of {sorted(source_models())}")
         cmd = [sys.executable, "-m", "adapter", "adapt", "--checkpoint", str(Path(checkpoint).relative_to(ROOT)),
                "--data", str(folder.relative_to(ROOT)), "--out", str(out.relative_to(ROOT)),
-               "--epochs", str(epochs), "--batch-size", str(batch_size), "--no-bf16", "--resume"]
+               "--epochs", str(epochs), "--batch-size", str(batch_size), "--precision", "fp32", "--resume"]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}).returncode
@@ -521,6 +521,7 @@ def _carried(previous: dict, done: set[tuple[str, str]]) -> tuple[dict, dict]:
 def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int = 400) -> int:
     from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
         triangulated_reference
+    from adapter.runtime import legacy_precision
 
     t0 = time.perf_counter()
     machine_start = machine()
@@ -579,7 +580,8 @@ def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int 
                 before, after = rows[method_name(src)], rows[adapted_name(src)]
                 cfg = log["config"]
                 adaptation[f"{key} ({src})"] = {
-                    "epochs": cfg["epochs"], "batch_size": cfg["batch_size"], "bf16": cfg["bf16"],
+                    "epochs": cfg["epochs"], "batch_size": cfg["batch_size"],
+                    "precision": legacy_precision(cfg)["precision"],
                     "pairs": log["pairs"], "steps_per_epoch": log["pairs"] // cfg["batch_size"],
                     "minutes": log["adapt_seconds"] / 60.0,
                     "mono_m_before": before["mono_m"], "mono_m_after": after["mono_m"],

@@ -107,7 +107,7 @@ def test_pretrain_trains_and_resumes_the_probe(tmp_path):
     from test_pretrain import dot_crops
 
     crops = dot_crops(8)
-    cfg = PretrainConfig(out=str(tmp_path / "a"), epochs=2, batch_size=4, warmup_steps=1, bf16=False, seed=1,
+    cfg = PretrainConfig(out=str(tmp_path / "a"), epochs=2, batch_size=4, warmup_steps=1, precision="fp32", seed=1,
                          probe_weight=10.0, loss_location=30.0)
     full = pretrain(cfg, crops=crops)
     _, payload = load_checkpoint(full["checkpoint"])

@@ -174,7 +174,7 @@ def lever_config(a: argparse.Namespace, name: str, lever: Lever) -> PretrainConf
     emulates bf16), then the lever's changes."""
     data = a.occlusion_data if lever.occluded else a.source
     return replace(PretrainConfig(data=(data,), out=str(a.work / name), epochs=1, batch_size=a.batch_size, lr=a.lr,
-                                  warmup_steps=a.warmup, bf16=False, seed=a.seed, threads=a.threads, init=a.init,
+                                  warmup_steps=a.warmup, precision="fp32", seed=a.seed, threads=a.threads, init=a.init,
                                   limit=a.steps * a.batch_size),
                    **lever.changes)
 
