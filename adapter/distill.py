@@ -28,8 +28,8 @@ Rehearsal (`--rehearsal data/source`): synthetic crops mixed into the same batch
 their own ground truth in every term (heatmaps from their 2D, delta / location from their
 3D), so the real-image fine-tune does not forget the synthetic domain.
 No calibration and no reference are read to make a label. The training itself is
-adapter.pretrain's loop (`pretrain(cfg, crops=CropSet)`), fine-tuning `--init`, fp32
-(bf16 is emulated on this CPU; the branch `speed` replaces that bool by a precision setting).
+adapter.pretrain's loop (`pretrain(cfg, crops=CropSet)`), fine-tuning `--init`, at
+`--precision` (auto: fp32 where bf16 is not native; adapter.runtime) on `--device`.
 Caveat for any evaluation against bench.bench_real's reference: it is MediaPipe's 2D
 triangulated, so a model distilled from MediaPipe is flattered by it, as MediaPipe is.
 """
@@ -48,6 +48,7 @@ from adapter.augment import AugmentConfig
 from adapter.cli import add_config_arguments, config_from_args, setting
 from adapter.errors import ConfigError
 from adapter.pretrain import CropSet, PretrainConfig, pretrain
+from adapter.runtime import PRECISIONS
 
 LABELS_3D = ("world", "fused")
 ROTATIONS = ("estimated", "paper")
@@ -71,7 +72,9 @@ class DistillConfig:
     lr: float = setting(2e-4, "Adam learning rate after the warm-up (fine-tuning: below pre-training's 1e-3)")
     warmup_steps: int = setting(10, "steps of linear warm-up")
     final_lr_fraction: float = setting(0.05, "the cosine decay ends at this fraction of --lr")
-    bf16: bool = setting(False, "bf16 autocast (emulated and slow on CPUs without native bf16)")
+    precision: str = setting("auto", "fp32, bf16, or auto (fp32 where bf16 is not native; adapter.runtime)",
+                             choices=PRECISIONS)
+    device: str = setting("cpu", "torch device: cpu, cuda or cuda:N (refused where it is not available)")
     augment: bool = setting(True, "augmentation (the --aug-* settings)")
     seed: int = setting(0, "seed of the batch order and augmentation")
     threads: int = setting(1, "torch intra-op threads (0: torch's default)")
@@ -216,7 +219,8 @@ def distill(cfg: DistillConfig, resume: bool = False) -> dict:
     trunk = load_checkpoint(cfg.init)[0].cfg.trunk
     pcfg = PretrainConfig(data=("<real crops: adapter.distill>",), out=cfg.out, trunk=trunk, epochs=cfg.epochs,
                           batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
-                          final_lr_fraction=cfg.final_lr_fraction, bf16=cfg.bf16, augment=cfg.augment,
+                          final_lr_fraction=cfg.final_lr_fraction, precision=cfg.precision, device=cfg.device,
+                          augment=cfg.augment,
                           seed=cfg.seed, threads=cfg.threads, init=cfg.init, augmentation=cfg.augmentation)
     summary = pretrain(pcfg, resume=resume, crops=crops)
     record = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(teacher.crops),

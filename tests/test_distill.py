@@ -161,6 +161,6 @@ def test_distill_settings_come_from_the_command_line():
     assert cfg.cams == (0, 2) and cfg.train_frames == (0, 40) and cfg.labels_3d == "world"
     assert cfg.augmentation.jpeg_p == 0.5 and cfg.augmentation.gamma == (0.8, 1.25)
     assert cfg.augmentation.white_balance == 0.1 and cfg.augmentation.zoom == AugmentConfig().zoom
-    assert not cfg.bf16  # fp32 by default: bf16 is emulated on this CPU
+    assert cfg.precision == "auto" and cfg.device == "cpu"  # fp32 where bf16 is not native
     with pytest.raises(SystemExit):
         ds.parse_args(["--labels-3d", "triangulated"])
