@@ -65,7 +65,7 @@ def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict, s
     cell ran with) and the same pre-trained bytes (a cell without a recorded hash is never
     reused: its model file may have been replaced since)."""
     return (cell["setting"], cell["headset"], cell["pair"]) == (setting, headset, pair) and \
-        not settings_differ(stored_config(cell["config"]), config, ("out",)) and \
+        not settings_differ(stored_config(cell["config"]), stored_config(config), ("out",)) and \
         cell.get("source_sha256") == source_sha256
 
 
