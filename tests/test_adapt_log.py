@@ -103,6 +103,7 @@ def _assert_same(got, want, where: str = "log") -> None:
         assert got == want, where
 
 
+@pytest.mark.slow
 def test_the_adaptation_log_for_a_fixed_seed_is_the_recorded_one(tmp_path):
     from adapter.runtime import legacy_precision
 
@@ -123,6 +124,7 @@ if __name__ == "__main__":  # record the fixture: PYTHONPATH=. python tests/test
     print(f"wrote {FIXTURE}", file=sys.stderr)
 
 
+@pytest.mark.slow
 def test_a_periodic_save_resumes_mid_epoch_bit_for_bit(tmp_path):
     """save_every: a run cut between saves (here: the data source fails at the third step)
     resumes from the last periodic save, mid-epoch, and ends with the uninterrupted run's

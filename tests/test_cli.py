@@ -86,6 +86,7 @@ def _pair_folder(root: Path, n: int) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_adaptation_settings_reach_the_run_from_the_command_line(tmp_path):
     pairs = _pair_folder(tmp_path / "pairs", 8)
     model = seed0_model(tmp_path / "model.pt")
@@ -106,6 +107,7 @@ def test_adaptation_settings_reach_the_run_from_the_command_line(tmp_path):
         assert torch.equal(state["teacher"][key], s), key
 
 
+@pytest.mark.slow
 def test_pretraining_settings_reach_the_run_from_the_command_line(tmp_path):
     from adapter.pretrain import parse_args, pretrain
     from test_pretrain import dot_crops
@@ -157,6 +159,7 @@ def test_config_options_follow_the_dataclass():
         p.parse_args(["--kind", "z"])
 
 
+@pytest.mark.slow
 def test_unusable_pairs_are_skipped_and_counted_up_to_the_limit(tmp_path, capsys):
     """A folder of pairs from devices: an undecodable file is skipped, counted and listed in
     the log; past max_skipped (here also an unmatched file) one line, exit 1, nothing written."""

@@ -237,6 +237,7 @@ def test_error_codes_of_the_live_service_map_to_their_exceptions(client, server,
         assert type(exc) is cls and exc.status == r.status_code, (r.status_code, r.text)
 
 
+@pytest.mark.slow
 def test_an_empty_store_and_a_service_without_token(tmp_path):
     empty = tmp_path / "no-shipped-bundles"
     empty.mkdir()

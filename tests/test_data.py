@@ -115,6 +115,7 @@ def _brute_sdf(p, a, b, ra, rb, steps=4001):
     return d.min(-1), c[k]
 
 
+@pytest.mark.slow
 def test_ray_round_cone_intersection_is_exact():
     rng = np.random.default_rng(3)
     for _ in range(8):

@@ -45,6 +45,7 @@ def test_heatmap_term_is_the_sum_of_per_joint_halves():
     torch.testing.assert_close(terms.total, 100 * terms.heatmap + terms.delta + 10 * terms.location)
 
 
+@pytest.mark.slow
 def test_a_few_steps_lower_the_loss(rng):
     torch.manual_seed(0)
     model = build_detnet("light").train()

@@ -31,6 +31,7 @@ def test_estimate_rotation_signature_unchanged():
     assert RotationReport.__module__ == "handpose.rotation.report"
 
 
+@pytest.mark.slow
 def test_predicted_error_covers_the_true_one_on_a_seeded_synthetic_set():
     pairs = [_pair(100 + i, angle, frames) for i, (angle, frames) in
              enumerate([(40, 60), (60, 80), (90, 60), (120, 100), (150, 60), (170, 80), (75, 120), (100, 50),
@@ -178,6 +179,7 @@ REAL = _shared() / "data" / "multiview_real" / "mediapipe_4cams.npz"
 
 @pytest.mark.skipif(not REAL.exists(), reason=f"real multi-view capture not found at {REAL} "
                                               f"(set S2DHAND_SHARED to the shared folder)")
+@pytest.mark.slow
 def test_real_pairs_median_and_coverage():
     data = np.load(REAL)
     w, h = (float(v) for v in data["image_size_wh"])
@@ -198,6 +200,7 @@ def test_real_pairs_median_and_coverage():
 
 @pytest.mark.skipif(not REAL.exists(), reason=f"real multi-view capture not found at {REAL} "
                                               f"(set S2DHAND_SHARED to the shared folder)")
+@pytest.mark.slow
 def test_real_four_cameras_averaged_jointly():
     from handpose.rotation import estimate_rotations
 

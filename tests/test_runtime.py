@@ -139,6 +139,7 @@ def test_old_bf16_records_map_to_precision():
     assert settings_differ(stored_config(old), config_record(AdaptConfig(device="cuda", compile=True, threads=1))) == []
 
 
+@pytest.mark.slow
 def test_pretrain_records_the_precision_auto_chose_and_trains_as_that_precision(tmp_path):
     from test_pretrain import dot_crops
 

@@ -196,6 +196,7 @@ def test_retention_keeps_the_last_n(store):
     assert ids == [shipped_bundle().name, "keep-2", "keep-3"]
 
 
+@pytest.mark.slow
 def test_restart_serves_what_the_pointer_says(store):
     server, _ = store
     with server.client() as c:
