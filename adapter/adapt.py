@@ -25,7 +25,6 @@ put in its own initial R or pseudo-label function (`adapt(..., initial_rotation=
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -39,7 +38,7 @@ import torch
 
 from adapter import s2dhand
 from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
-from adapter.cli import add_config_arguments, config_from_args, setting
+from adapter.cli import parse_resumable, setting
 from adapter.data.pairs import MAX_SKIPPED
 from adapter.detnet import DetNet
 from adapter.errors import ConfigError, StaleStateError, TrainingError
@@ -449,10 +448,6 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m adapter adapt", description=__doc__.splitlines()[0])
-    add_config_arguments(p, AdaptConfig)
-    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    a = p.parse_args(argv)
-    cfg = config_from_args(AdaptConfig, a)
+    cfg, resume = parse_resumable(AdaptConfig, "python -m adapter adapt", __doc__.splitlines()[0], argv)
     print("config:", json.dumps(asdict(cfg), default=str))
-    return 0 if adapt(cfg, resume=a.resume)["finished"] else 130
+    return 0 if adapt(cfg, resume=resume)["finished"] else 130

@@ -114,3 +114,13 @@ def config_from_args(cls: type[T], args: argparse.Namespace, *, skip: Iterable[s
             v = getattr(args, f.name)
             values[f.name] = tuple(v) if typing.get_origin(kind) is tuple else v
     return cls(**values)
+
+
+def parse_resumable(cls: type[T], prog: str, description: str, argv: list[str] | None = None) -> tuple[T, bool]:
+    """A training command's line (pretrain, adapt, distill): the config of `cls` and `--resume`
+    (continue from <out>/last.pt), as (config, resume)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    add_config_arguments(p, cls)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    a = p.parse_args(argv)
+    return config_from_args(cls, a), a.resume

@@ -36,7 +36,6 @@ triangulated, so a model distilled from MediaPipe is flattered by it, as MediaPi
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,7 +44,7 @@ import numpy as np
 import torch
 
 from adapter.augment import AugmentConfig
-from adapter.cli import add_config_arguments, config_from_args, setting
+from adapter.cli import parse_resumable, setting
 from adapter.errors import ConfigError
 from adapter.pretrain import CropSet, PretrainConfig, pretrain
 from adapter.runtime import PRECISIONS
@@ -246,11 +245,7 @@ def distill(cfg: DistillConfig, resume: bool = False) -> dict:
 
 def parse_args(argv: list[str] | None = None) -> tuple[DistillConfig, bool]:
     """The command line as (config, resume)."""
-    p = argparse.ArgumentParser(prog="python -m adapter distill", description=__doc__.splitlines()[0])
-    add_config_arguments(p, DistillConfig)
-    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    a = p.parse_args(argv)
-    return config_from_args(DistillConfig, a), a.resume
+    return parse_resumable(DistillConfig, "python -m adapter distill", __doc__.splitlines()[0], argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,6 @@ scratch or `--init` the source model (fine-tuning: the shipped in-domain model; 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -31,7 +30,7 @@ from tqdm import tqdm
 
 from adapter.augment import AugmentConfig, augment_batch, batch_generator
 from adapter.checkpoint import load_checkpoint, save_checkpoint
-from adapter.cli import add_config_arguments, config_from_args, setting
+from adapter.cli import parse_resumable, setting
 from adapter.detnet import build_detnet
 from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, detnet_loss, make_targets
 from adapter.probe import PooledProbe, probe_loss, trunk_features
@@ -265,11 +264,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
 
 def parse_args(argv: list[str] | None = None) -> tuple[PretrainConfig, bool]:
     """The command line as (config, resume)."""
-    p = argparse.ArgumentParser(prog="python -m adapter pretrain", description=__doc__.splitlines()[0])
-    add_config_arguments(p, PretrainConfig)
-    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    a = p.parse_args(argv)
-    return config_from_args(PretrainConfig, a), a.resume
+    return parse_resumable(PretrainConfig, "python -m adapter pretrain", __doc__.splitlines()[0], argv)
 
 
 def main(argv: list[str] | None = None) -> int:

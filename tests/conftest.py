@@ -16,3 +16,12 @@ def random_hand(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
 
 
 from service_harness import service_server  # noqa: E402,F401  the service tests' real server (session)
+
+
+@pytest.fixture(scope="session")
+def synthetic_bundles(tmp_path_factory):
+    """A shipped-bundles folder whose default is the synthetic-only model (the jobs tests'
+    pairs are synthetic): tests.jobs_helpers.export_synthetic_bundles, once per session."""
+    from tests.jobs_helpers import export_synthetic_bundles
+
+    return export_synthetic_bundles(tmp_path_factory.mktemp("synthetic_bundles"))

@@ -19,6 +19,20 @@ def shipped_bundle() -> Path:
     return BUNDLES_DIR / (BUNDLES_DIR / "DEFAULT").read_text().strip()
 
 
+def export_synthetic_bundles(out: Path) -> Path:
+    """A bundles folder (as `S2DHAND_SHIPPED_BUNDLES_DIR`) whose default is the synthetic-only
+    model, models/pretrained/detnet_light.pt, on the STB layout. The jobs tests adapt on pairs
+    of a synthetic rig; the shipped default is distilled on real crops (8-9 mm worse on the
+    synthetic headsets), and a tiny adaptation of it on 16 synthetic pairs is for the check a
+    coin toss (measured: rejected, 1.7 degrees more disagreement for 0.7 mm better agreement)."""
+    from adapter.export import main as export_main
+
+    assert export_main(["--checkpoint", str(REPO_ROOT / "models" / "pretrained" / "detnet_light.pt"),
+                        "--layout", "stb", "--rotation", "identity", "--intrinsics", "stb",
+                        "--out", str(out), "--default"]) == 0
+    return out
+
+
 def render_pairs(out: Path, frames: int = 20, rig: str = "headset2", seed: int = 3) -> tuple[Path, dict]:
     """`frames` pairs (top_left, top_right) of rigs/<rig>.json as a folder of pairs with
     crops.json; returns (folder, intrinsics {K1, K2, image_size1, image_size2})."""

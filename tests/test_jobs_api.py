@@ -182,12 +182,13 @@ def _wait(client, job_id, pred, timeout_s=900):
 
 
 @pytest.mark.slow
-def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs):
+def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs, synthetic_bundles):
     import os
 
     folder, intr = pairs
     data = tmp_path / "data"
-    server = start_server(data, max_batch=2, min_pairs=MIN_PAIRS, cancel_deadline_s=2)
+    server = start_server(data, max_batch=2, min_pairs=MIN_PAIRS, cancel_deadline_s=2,
+                          shipped_bundles_dir=synthetic_bundles)
     h = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
     files, form = stb_request()
     try:
@@ -203,7 +204,8 @@ def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs):
             assert c.post("/v1/pose", files=files, data=form).json()["bundle_id"] == old  # still serving
     finally:
         server.stop()
-    server = start_server(data, max_batch=2, min_pairs=MIN_PAIRS, cancel_deadline_s=2)
+    server = start_server(data, max_batch=2, min_pairs=MIN_PAIRS, cancel_deadline_s=2,
+                          shipped_bundles_dir=synthetic_bundles)
     try:
         with server.client() as c:
             job = _wait(c, job_id, lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))

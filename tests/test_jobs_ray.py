@@ -107,13 +107,15 @@ def test_ray_runner_runs_a_job_to_a_checked_bundle_and_cancels_another(tmp_path,
         runner.close()
 
 
-def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_path, ray_head, pairs):
+def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_path, ray_head, pairs,
+                                                                           synthetic_bundles):
     """The end-to-end story over HTTP with S2DHAND_RUNNER=ray: the job runs as a Ray job."""
     from service_harness import ADMIN_TOKEN, start_server, stb_request
     from tests.test_jobs_api import _wait, archive, upload
 
     folder, intr = pairs
-    server = start_server(tmp_path / "data", max_batch=2, min_pairs=8, runner="ray", ray_address=ray_head)
+    server = start_server(tmp_path / "data", max_batch=2, min_pairs=8, runner="ray", ray_address=ray_head,
+                          shipped_bundles_dir=synthetic_bundles)
     h = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
     files, form = stb_request()
     try:
