@@ -101,15 +101,10 @@ def fuse_views(own: np.ndarray, others: list[np.ndarray]) -> np.ndarray:
     """Plain per-joint mean of one view's wrist-relative 3D (21, 3) and other views' 3D
     already rotated into its axes (each (21, 3)), every other view first brought to this
     view's wrist -> middle-MCP bone. Returns (21, 3) in the own view's axes and scale."""
-    from handpose.skeleton import REFERENCE_BONE
+    from handpose.geometry import bone_length, scale_to_bone, wrist_align
 
-    i, j = REFERENCE_BONE
-    own = own - own[0]
-    bone = np.linalg.norm(own[j] - own[i])
-    views = [own]
-    for o in others:
-        o = o - o[0]
-        views.append(o * (bone / max(np.linalg.norm(o[j] - o[i]), 1e-9)))
+    own = wrist_align(own)
+    views = [own] + [scale_to_bone(wrist_align(o), bone_length(own)) for o in others]
     return np.mean(views, axis=0)
 
 
