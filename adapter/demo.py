@@ -41,6 +41,34 @@ def stb_frame0(stb: Path) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     return boxes, mirror_joints(stb_to_project(para)[0])  # stb_to_project mirrors to a right hand
 
 
+STB_IMAGES = ("BB_left_0.png", "BB_right_0.png")
+
+
+def stb_crops(stb: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Frame 0's two crops (2, 128, 128, 3) uint8 RGB, boxes from STB's labels (stb_frame0),
+    and its joints (21, 3) mm; FileNotFoundError (its `filename` set) for an image that cannot be read."""
+    images = []
+    for name in STB_IMAGES:
+        image = cv2.imread(str(stb / name), cv2.IMREAD_COLOR)
+        if image is None:
+            error = FileNotFoundError(f"cannot read {stb / name}")
+            error.filename = str(stb / name)
+            raise error
+        images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    boxes, truth = stb_frame0(stb)
+    return np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)]), truth
+
+
+def predict_stb(model, crops: np.ndarray, bone_mm: float):
+    """Both views of the STB crops (a left hand, mirrored into the network) and their fusion
+    in view 1's frame with R = identity (the pair is rectified): (ViewPrediction, fused (21, 3) mm)."""
+    from adapter.predict import predict_crops
+
+    pred = predict_crops(model, crops, left=True, bone_mm=bone_mm)
+    fused1, _ = fuse(pred.joints[0], pred.joints[1], np.eye(3), pred.confidence[0], pred.confidence[1])
+    return pred, fused1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m adapter demo", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
@@ -51,18 +79,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from adapter.checkpoint import load_checkpoint
     from adapter.detnet import build_detnet
-    from adapter.predict import predict_crops
-
-    stb = STB_DIR
-    images = []
-    for name in ("BB_left_0.png", "BB_right_0.png"):
-        image = cv2.imread(str(stb / name), cv2.IMREAD_COLOR)
-        if image is None:
-            print(f"error: cannot read {stb / name}", file=sys.stderr)
-            return 2
-        images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
-    boxes, truth = stb_frame0(stb)
-    crops = np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)])
+    try:
+        crops, truth = stb_crops(STB_DIR)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     bone_mm = DEFAULT_REFERENCE_BONE_MM
     if args.checkpoint.is_file():
@@ -75,17 +96,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"model: NO CHECKPOINT at {args.checkpoint}; untrained {args.trunk} DetNet (seed 0):"
               " the joints below are meaningless until a pre-trained model is shipped")
 
-    pred = predict_crops(model, crops, left=True, bone_mm=bone_mm)
-    # The STB pair is rectified: the right camera is the left one shifted, R = identity.
-    r = np.eye(3)
-    fused1, _ = fuse(pred.joints[0], pred.joints[1], r, pred.confidence[0], pred.confidence[1])
+    pred, fused1 = predict_stb(model, crops, bone_mm)
     print(f"{'joint':<12}{'left view (mm)':>27}{'right view (mm)':>27}{'fused (mm)':>27}  conf L/R")
     for j, name in enumerate(JOINT_NAMES):
         row = [f"{pred.joints[v, j, 0]:8.1f}{pred.joints[v, j, 1]:8.1f}{pred.joints[v, j, 2]:8.1f}" for v in (0, 1)]
         row.append(f"{fused1[j, 0]:8.1f}{fused1[j, 1]:8.1f}{fused1[j, 2]:8.1f}")
         print(f"{name:<12}" + "".join(f"{c:>27}" for c in row)
               + f"  {pred.confidence[0, j]:.2f}/{pred.confidence[1, j]:.2f}")
-    angle = float(rotation_angle(kabsch(pred.joints[0], pred.joints[1]), r))
+    angle = float(rotation_angle(kabsch(pred.joints[0], pred.joints[1]), np.eye(3)))
     # STB's labels, used here only to score the output (wrist-relative, scale-aligned).
     err = [float(joint_errors(j, truth).mean()) for j in (pred.joints[0], pred.joints[1], fused1)]
     print(f"error vs STB labels: left {err[0]:.1f} mm, right {err[1]:.1f} mm, fused {err[2]:.1f} mm")

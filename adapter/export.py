@@ -45,7 +45,7 @@ from adapter.detnet import DetNet
 from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
                              BundleError, Manifest, rotation_fields, utc_now, valid_bundle_id,
                              verify_bundle, write_json_atomic)
-from handpose.crop import HEATMAP_SIZE, INPUT_SIZE, NORMALISATION, crop_image
+from handpose.crop import HEATMAP_SIZE, INPUT_SIZE, NORMALISATION
 from handpose.pose import MIRROR, effective_rotation
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM, JOINT_NAMES, REFERENCE_BONE
 
@@ -147,21 +147,16 @@ def _with_mirrored_copies(v1: np.ndarray, v2: np.ndarray) -> tuple[np.ndarray, n
 
 def stb_pair() -> tuple[np.ndarray, np.ndarray]:
     """The repository's STB pair (frame 0, a left hand) as mirrored network crops (1, 3, 128, 128) x2."""
-    import cv2
-
-    from adapter.demo import stb_frame0
+    from adapter.demo import stb_crops
     from adapter.paths import STB_DIR
     from handpose.crop import normalise_image
 
-    boxes, _ = stb_frame0(STB_DIR)
-    views = []
-    for name, box in zip(("BB_left_0.png", "BB_right_0.png"), boxes):
-        image = cv2.imread(str(STB_DIR / name), cv2.IMREAD_COLOR)
-        if image is None:
-            raise BundleError(f"{STB_DIR / name}: cannot read the STB image", STB_DIR / name)
-        crop, _ = crop_image(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), box)
-        views.append(normalise_image(crop[:, ::-1])[None])  # left hand: mirrored before the net
-    return views[0], views[1]
+    try:
+        crops, _ = stb_crops(STB_DIR)
+    except FileNotFoundError as exc:
+        raise BundleError(f"{exc.filename}: cannot read the STB image", Path(exc.filename)) from exc
+    left, right = (normalise_image(crop[:, ::-1])[None] for crop in crops)  # left hand: mirrored before the net
+    return left, right
 
 
 def pair_crops(root: str | Path, split: str, cams: tuple[str, str], limit: int) -> tuple[np.ndarray, np.ndarray]:

@@ -428,23 +428,15 @@ def mediapipe_fused_predictions(capture, cams_frames: dict[int, np.ndarray], tra
 def stb_row(path: str | Path) -> dict:
     """One checkpoint on the real STB pair (assets/stb, frame 0, STB's own labels; adapter.demo's
     crops and scoring): mean joint error of the left view, the right view and their fusion, mm."""
-    import cv2
-
     from adapter.checkpoint import load_checkpoint
-    from adapter.demo import stb_frame0
+    from adapter.demo import predict_stb, stb_crops
     from adapter.paths import STB_DIR
-    from adapter.predict import predict_crops
-    from handpose.crop import crop_image
-    from handpose.geometry import fuse
     from handpose.metrics import joint_errors
+    from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
     model, payload = load_checkpoint(path)
-    boxes, truth = stb_frame0(STB_DIR)
-    images = [cv2.cvtColor(cv2.imread(str(STB_DIR / n), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-              for n in ("BB_left_0.png", "BB_right_0.png")]
-    crops = np.stack([crop_image(im, box)[0] for im, box in zip(images, boxes)])
-    pred = predict_crops(model, crops, left=True, bone_mm=float(payload.get("reference_bone_mm", 80.0)))
-    fused, _ = fuse(pred.joints[0], pred.joints[1], np.eye(3), pred.confidence[0], pred.confidence[1])
+    crops, truth = stb_crops(STB_DIR)
+    pred, fused = predict_stb(model, crops, float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM)))
     return {k: float(joint_errors(j, truth).mean()) for k, j in
             (("left", pred.joints[0]), ("right", pred.joints[1]), ("fused", fused))}
 
