@@ -20,6 +20,7 @@ COMMANDS = {
     "evaluate": ("adapter.evaluate", "Mono-M / Dual-M per camera pair on headset test splits"),
     "worker": ("adapter.worker", "re-adaptation jobs: claim one from the job store, adapt, export, check"),
     "check": ("adapter.check", "the label-free check of a re-adapted model against the R-reinitialised baseline"),
+    "readout": ("adapter.checkpoint", "set how a checkpoint's DetNet reads joints from its maps (weighted, argmax)"),
     "export": ("adapter.export", "a model bundle: DetNet + R as one dual-view ONNX graph, parity-checked"),
 }
 

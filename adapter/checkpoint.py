@@ -11,11 +11,12 @@ from typing import Any
 
 import torch
 
-from adapter.detnet import DetNet, DetNetConfig, check_state_dict
+from adapter.detnet import READOUTS, DetNet, DetNetConfig, check_state_dict
 from adapter.errors import CheckpointError
 from handpose.bundle import file_sha256  # one hash for bundles and checkpoints (re-exported)
 
-__all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint"]
+__all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint",
+           "set_readout"]
 
 FORMAT = "s2dhand-detnet/1"
 
@@ -64,3 +65,32 @@ def load_checkpoint(path: str | Path, trunk: str | None = None) -> tuple[DetNet,
         raise CheckpointError(f"checkpoint {path}: {exc}") from exc
     model.load_state_dict(payload["state_dict"])
     return model.eval(), payload
+
+
+def set_readout(path: str | Path, readout: str, out: str | Path | None = None) -> Path:
+    """Rewrite a checkpoint with another read-out (adapter.detnet `readout`): the same weights,
+    history and every other entry; only how joints are read from the maps changes. Written
+    atomically to `out` (default: in place). Returns the path written."""
+    if readout not in READOUTS:
+        raise CheckpointError(f"unknown read-out {readout!r}; expected one of {READOUTS}")
+    payload = read_checkpoint(path)
+    model, _ = load_checkpoint(path)  # checks the weights before anything is written
+    model.cfg = DetNetConfig.from_dict({**payload["config"], "readout": readout})
+    extra = {k: v for k, v in payload.items() if k not in ("format", "config", "state_dict")}
+    return save_checkpoint(Path(out or path), model, **extra)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m adapter readout CHECKPOINT {weighted,argmax} [--out PATH]`."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m adapter readout",
+                                description="set how a checkpoint's DetNet reads joints from its maps")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("readout", choices=READOUTS)
+    p.add_argument("--out", type=Path, default=None, help="write here instead of in place")
+    args = p.parse_args(argv)
+    before = DetNetConfig.from_dict(read_checkpoint(args.checkpoint)["config"]).readout
+    written = set_readout(args.checkpoint, args.readout, args.out)
+    print(f"{written}: read-out {before} -> {args.readout}")
+    return 0

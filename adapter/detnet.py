@@ -9,7 +9,13 @@ stride-2 bottleneck with a max-pool shortcut), block2 and block3 with dilation i
 stride so the map stays 32x32, and a 3x3 `squeeze`. Then a 2-channel coordinate tile and
 three heads in sequence, each seeing the previous heads' outputs: heatmaps H (21, sigmoid),
 delta maps D (21x3, bone directions), location maps L (21x3, root-relative joints divided by
-the 0 -> 9 bone). Joint j = L_j read at the argmax of H_j; its confidence = max(H_j).
+the 0 -> 9 bone). Joint j = L_j averaged over the map weighted by H_j (`readout` "weighted",
+the default) or read at the argmax of H_j ("argmax", the paper's); its confidence = max(H_j),
+its 2D peak the argmax cell either way. The weighted read-out is this project's departure from
+the paper, chosen by measurement (docs/results/readout.md: on held-out real frames 54.2 -> 48.2
+mm, on the STB pair 68.5 -> 41.5, on synthetic headset crops 69 -> 63 for the synthetic model;
+no training involved): the heatmap peak of these models is often cells off the joint, while the
+location maps are right near it, and a wrong argmax reads an untrained value.
 Parameter names are part of the checkpoint format: renaming a module is a breaking change.
 """
 
@@ -26,6 +32,8 @@ from handpose.crop import HEATMAP_SIZE, INPUT_SIZE
 from handpose.skeleton import NUM_JOINTS
 
 TrunkName = Literal["faithful", "light"]
+ReadoutName = Literal["weighted", "argmax"]
+READOUTS = ("weighted", "argmax")
 
 
 @dataclass(frozen=True)
@@ -41,6 +49,11 @@ class DetNetConfig:
     squeeze: int = 256
     head: int = 256
     root: int = 0  # joint the location maps are relative to (ckp_detnet_68 uses 9)
+    readout: ReadoutName = "weighted"  # how joints are read from the maps (module docstring)
+
+    def __post_init__(self):
+        if self.readout not in READOUTS:
+            raise ValueError(f"unknown read-out {self.readout!r}; expected one of {READOUTS}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -48,6 +61,9 @@ class DetNetConfig:
     @classmethod
     def from_dict(cls, d: Mapping) -> "DetNetConfig":
         d = dict(d)
+        # Configurations written before the read-out was a setting were trained, measured and
+        # exported with the argmax read-out; they keep it.
+        d.setdefault("readout", "argmax")
         for key in ("widths", "depths", "dilations"):
             if key in d:
                 d[key] = tuple(d[key])
@@ -186,11 +202,30 @@ def read_at_cells(location: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
 
 def read_weighted(heatmaps: torch.Tensor, location: torch.Tensor) -> torch.Tensor:
     """Each joint's location maps averaged over the map, weighted by its heatmap (a soft
-    read-out a wrong argmax cannot throw off by whole cells; a diagnosis's, not DetNet's).
+    read-out a wrong argmax cannot throw off by whole cells; DetNet's default, `readout`).
 
     heatmaps (B, J, S, S) >= 0, location (B, J, 3, S, S) -> joints (B, J, 3).
     """
     w = heatmaps / heatmaps.sum((-2, -1), keepdim=True).clamp(min=1e-12)
+    return (location * w[:, :, None]).sum((-2, -1))
+
+
+def read_local(heatmaps: torch.Tensor, location: torch.Tensor, radius: int = 2) -> torch.Tensor:
+    """Each joint's location maps averaged over a (2 radius + 1)^2 window around its heatmap
+    argmax, weighted by the heatmap there (between read_joints, radius 0, and read_weighted,
+    the whole map: it keeps a second blob elsewhere on the map out of the average).
+
+    heatmaps (B, J, S, S) >= 0, location (B, J, 3, S, S) -> joints (B, J, 3).
+    """
+    b, j, s, _ = heatmaps.shape
+    index = heatmaps.reshape(b, j, s * s).argmax(-1)
+    col, row = index % s, torch.div(index, s, rounding_mode="floor")
+    grid = torch.arange(s, device=heatmaps.device)
+    near_col = (grid[None, None, :] - col[..., None]).abs() <= radius  # (B, J, S) over columns
+    near_row = (grid[None, None, :] - row[..., None]).abs() <= radius  # over rows
+    window = near_row[..., :, None] & near_col[..., None, :]
+    w = heatmaps * window.to(heatmaps.dtype)
+    w = w / w.sum((-2, -1), keepdim=True).clamp(min=1e-12)
     return (location * w[:, :, None]).sum((-2, -1))
 
 
@@ -223,6 +258,8 @@ class DetNet(nn.Module):
         d = d.reshape(b, NUM_JOINTS, 3, s, s)
         loc = loc.reshape(b, NUM_JOINTS, 3, s, s)
         joints, confidence, peaks = read_joints(h, loc)
+        if self.cfg.readout == "weighted":
+            joints = read_weighted(h, loc)
         return DetNetOutput(h, d, loc, joints, confidence, peaks)
 
 
@@ -255,18 +292,20 @@ def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor]) -> Non
             raise ValueError(f"checkpoint has unexpected entry {key!r}")
 
 
-def load_reference_state_dict(state: Mapping[str, torch.Tensor], root: int = 0) -> DetNet:
+def load_reference_state_dict(state: Mapping[str, torch.Tensor], root: int = 0,
+                              readout: ReadoutName = "argmax") -> DetNet:
     """A faithful DetNet holding a published S2DHand state dict (plain dict of tensors,
     optionally `module.`-prefixed). `root`: the joint its location maps are relative to
-    (0 for ckp_detnet_37, 9 for ckp_detnet_68); record it, wrist-align outputs downstream."""
+    (0 for ckp_detnet_37, 9 for ckp_detnet_68); record it, wrist-align outputs downstream.
+    `readout`: "argmax", as the published models were evaluated, unless told otherwise."""
     state = strip_module_prefix(state)
-    model = DetNet(DetNetConfig(root=root))
+    model = DetNet(DetNetConfig(root=root, readout=readout))
     check_state_dict(model, state)
     model.load_state_dict(state, strict=True)
     return model
 
 
-def load_reference_checkpoint(path: str | Path, root: int = 0) -> DetNet:
+def load_reference_checkpoint(path: str | Path, root: int = 0, readout: ReadoutName = "argmax") -> DetNet:
     """Import a published S2DHand checkpoint file (`torch.save`d state dict)."""
     try:
         state = torch.load(Path(path), map_location="cpu", weights_only=True)
@@ -274,7 +313,7 @@ def load_reference_checkpoint(path: str | Path, root: int = 0) -> DetNet:
         raise ValueError(f"cannot read checkpoint {path}: {exc}") from exc
     if not isinstance(state, Mapping):
         raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
-    return load_reference_state_dict(state, root)
+    return load_reference_state_dict(state, root, readout)
 
 
 def count_macs(model: nn.Module, size: int = INPUT_SIZE) -> int:

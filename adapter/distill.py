@@ -69,6 +69,7 @@ class DistillConfig:
     epochs: int = setting(8, "passes over the crops")
     batch_size: int = setting(32, "crops per step")
     lr: float = setting(2e-4, "Adam learning rate after the warm-up (fine-tuning: below pre-training's 1e-3)")
+    loss_readout: float = setting(0.0, "weight of the loss's read-out term (adapter.loss; 0: the reference's loss)")
     warmup_steps: int = setting(10, "steps of linear warm-up")
     final_lr_fraction: float = setting(0.05, "the cosine decay ends at this fraction of --lr")
     precision: str = setting("auto", "fp32, bf16, or auto (fp32 where bf16 is not native; adapter.runtime)",
@@ -215,7 +216,8 @@ def distill(cfg: DistillConfig, resume: bool = False) -> dict:
                           batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                           final_lr_fraction=cfg.final_lr_fraction, precision=cfg.precision, device=cfg.device,
                           augment=cfg.augment,
-                          seed=cfg.seed, threads=cfg.threads, init=cfg.init, augmentation=cfg.augmentation)
+                          seed=cfg.seed, threads=cfg.threads, init=cfg.init, augmentation=cfg.augmentation,
+                          loss_readout=cfg.loss_readout)
     summary = pretrain(pcfg, resume=resume, crops=crops)
     record = {"config": json.loads(json.dumps(asdict(cfg))), "crops": len(teacher.crops),
               "rehearsal_crops": len(crops) - len(teacher.crops),

@@ -549,7 +549,8 @@ def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_cro
         else:
             shutil.copyfile(src.checkpoint, ckpt)
         r, q = rotation_fields(src.rotation)
-        prov = {**src.provenance, "exporter": f"torch {torch.__version__} dynamo, opset {OPSET}"}
+        prov = {**src.provenance, "readout": src.model.cfg.readout,
+                "exporter": f"torch {torch.__version__} dynamo, opset {OPSET}"}
         manifest = Manifest(schema_version=SCHEMA_VERSION, bundle_id=bundle_id, created=utc_now(), layout=src.layout,
                             rotation=r, rotation_quaternion=q, reference_bone_mm=src.bone_mm, intrinsics=intrinsics,
                             input=input_spec(), joint_names=list(JOINT_NAMES), trunk=trunk, precision=precision,

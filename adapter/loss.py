@@ -11,6 +11,12 @@ The heatmap term sums 21 per-joint halves, about 1050x the plain MSE over all jo
 plain 100x MSE is ten times too weak and stalls at the all-zero heatmap. The delta and
 location terms may be weighted by another map than H* (Targets.weight; adaptation's
 `weight_3d`), the heatmap term never is.
+
+A fourth term, not the reference's and off by default (weight 0), scores the joints as
+DetNet's weighted read-out gives them (adapter.detnet.read_weighted):
+    w_r * ||read_weighted(H, L) - L*||_F / B
+It trains the location maps wherever the heatmap puts weight, not only near the true joint,
+and the heatmap to put its weight where the maps are right (integral regression).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import NamedTuple
 
 import torch
 
+from adapter.detnet import read_weighted
 from handpose.crop import HEATMAP_SIZE, INPUT_SIZE
 from handpose.skeleton import PARENTS, REFERENCE_BONE, ROOT
 
@@ -27,11 +34,12 @@ _EPS = 1e-8
 
 
 class LossWeights(NamedTuple):
-    """The weights of the three loss terms; the reference's are `WEIGHTS`."""
+    """The weights of the loss terms; the reference's are `WEIGHTS` (no read-out term)."""
 
     heatmap: float
     delta: float
     location: float
+    readout: float = 0.0
 
 
 WEIGHTS = LossWeights(heatmap=100.0, delta=1.0, location=10.0)
@@ -53,6 +61,7 @@ class LossTerms(NamedTuple):
     heatmap: torch.Tensor
     delta: torch.Tensor
     location: torch.Tensor
+    readout: torch.Tensor
 
 
 def gaussian_heatmaps(uv: torch.Tensor, size: int = HEATMAP_SIZE, input_size: int = INPUT_SIZE,
@@ -110,8 +119,8 @@ def make_targets(joints: torch.Tensor, uv: torch.Tensor | None = None,
 def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Tensor,
                 targets: Targets, weights: LossWeights = WEIGHTS) -> LossTerms:
     """The DetNet loss of one batch. heatmaps (B, 21, S, S); delta, location (B, 21, 3, S, S);
-    `weights` of the three terms (the reference's by default). The terms are returned
-    unweighted, the total weighted."""
+    `weights` of the terms (the reference's by default). The terms are returned
+    unweighted, the total weighted; `readout` is 0 when its weight is."""
     b = heatmaps.shape[0]
     h_star = targets.heatmaps
     # Σ_j ½ mean_{b,pixels}: mean over batch and pixels per joint, halved, summed over joints.
@@ -120,4 +129,9 @@ def detnet_loss(heatmaps: torch.Tensor, delta: torch.Tensor, location: torch.Ten
     dm = torch.linalg.vector_norm((delta - targets.delta[..., None, None]) * weight) / b
     lm = torch.linalg.vector_norm((location - targets.location[..., None, None]) * weight) / b
     total = weights.heatmap * hm + weights.delta * dm + weights.location * lm
-    return LossTerms(total, hm, dm, lm)
+    if weights.readout:
+        rm = torch.linalg.vector_norm(read_weighted(heatmaps, location) - targets.location) / b
+        total = total + weights.readout * rm
+    else:  # not computed when off (the reference's loss, and no cost)
+        rm = torch.zeros((), dtype=total.dtype, device=total.device)
+    return LossTerms(total, hm, dm, lm, rm)

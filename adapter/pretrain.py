@@ -72,13 +72,15 @@ class PretrainConfig:
     loss_heatmap: float = setting(WEIGHTS.heatmap, "weight of the loss's heatmap term")
     loss_delta: float = setting(WEIGHTS.delta, "weight of the delta (bone direction) term")
     loss_location: float = setting(WEIGHTS.location, "weight of the location term")
+    loss_readout: float = setting(WEIGHTS.readout, "weight of the read-out term (adapter.loss: the weighted "
+                                  "read-out's joints against the labels; 0: the reference's loss)")
     probe_weight: float = setting(0.0, "also train adapter.probe's pooled-features joint regression on the "
                                   "trunk, its loss times this (a diagnosis; 0: none)")
     augmentation: AugmentConfig = setting(default_factory=AugmentConfig, prefix="aug")
 
     @property
     def loss_weights(self) -> LossWeights:
-        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location)
+        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location, self.loss_readout)
 
 
 @dataclass
@@ -174,6 +176,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         start_epoch, start_step = payload["epoch"], payload["step"]
         history, elapsed = payload["history"], payload["elapsed_s"]
         partial = payload.get("epoch_losses", [])
+        # Step losses saved before the read-out term existed lack its entry (index 4): add a 0.
+        partial = [l[:4] + [0.0] + l[4:] if len(l) == (5 if probe is not None else 4) else l for l in partial]
         print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
 
     def first_batch_loss(m: torch.nn.Module, precision: str) -> torch.Tensor:  # what --precision auto times
@@ -230,10 +234,11 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
 
     def end_epoch(epoch: int, seconds: float) -> None:
         losses = epoch_losses.pop(epoch, [])
-        mean = np.mean(losses, 0) if losses else np.full(5 if probe else 4, np.nan)
+        mean = np.mean(losses, 0) if losses else np.full(6 if probe else 5, np.nan)
         history.append({"epoch": epoch + 1, "loss": float(mean[0]), "heatmap": float(mean[1]),
                         "delta": float(mean[2]), "location": float(mean[3]),
-                        **({"probe": float(mean[4])} if probe else {}),
+                        **({"readout": float(mean[4])} if cfg.loss_readout else {}),
+                        **({"probe": float(mean[5])} if probe else {}),
                         "seconds": seconds, "lr": sched.get_last_lr()[0]})
 
     def save_state(epoch: int, step: int, elapsed: float) -> None:

@@ -47,7 +47,8 @@ ROOT = Path(__file__).resolve().parent.parent
 from bench.common import machine, write_json  # noqa: E402
 
 PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
-SHIPPED = {"cross": "models/pretrained/detnet_light.pt", "indomain": "models/pretrained/detnet_light_indomain.pt"}
+SHIPPED = {"real": "models/pretrained/detnet_light_real.pt", "cross": "models/pretrained/detnet_light.pt",
+           "indomain": "models/pretrained/detnet_light_indomain.pt"}
 DATA_DIR = ROOT / "data" / "real_pairs"  # the exported folders of pairs (git-ignored)
 RUNS_DIR = ROOT / "runs" / "real"  # adaptation runs (git-ignored)
 DOC = ROOT / "docs" / "results" / "real_pairs.md"
@@ -263,7 +264,7 @@ def markdown(report: dict) -> str:
               "- MediaPipe (world): MediaPipe Hands 0.10.21's world landmarks from the capture's npz, each camera "
               "and frame on its own; Dual-M fuses its two views like the networks' (plain average after R).",
               "- Adapted: `python -m adapter adapt` (main's CLI defaults: lr 5e-4, alpha 0.7, ABM + RGR, R "
-              "momentum 0.999; here fp32, batch 16) of the shipped cross-domain model on the pair's exported "
+              "momentum 0.999; here fp32, batch 16) of a shipped or distilled model (the row's name says which) on the pair's exported "
               "crops (view1/ view2/ folder, no label), initial R from all of the pair's frames; its learned R "
               "is the bundle's R.", "",
               "## Per camera: Mono (mean joint error of the camera's own prediction)", "",
@@ -279,7 +280,7 @@ def markdown(report: dict) -> str:
               "Dual-M with R from: the paper's 3D-only initialisation (per-frame Kabsch of the two views' "
               "predictions, chordal mean), `handpose.rotation.estimate_rotation` with the intrinsics (2D + 3D), "
               "the adapted model's learned R, and the calibration (an oracle, not available to a device). "
-              "'adapted' is the shipped cross-domain model after S2DHand on that pair's unlabeled crops.", "",
+              "'adapted X' is model X after S2DHand on that pair's unlabeled crops.", "",
               "| pair | angle | frames | method | Mono-M | Dual-M paper R | Dual-M est. R | Dual-M learned R "
               "| Dual-M calib. R | R err paper | R err est. | R err learned |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

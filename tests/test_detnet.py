@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from adapter.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from adapter.detnet import (FAITHFUL, LIGHT, DetNet, build_detnet, count_macs,
-                            load_reference_checkpoint, load_reference_state_dict, read_joints)
+from adapter.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint, set_readout
+from adapter.detnet import (FAITHFUL, LIGHT, DetNet, DetNetConfig, build_detnet, count_macs,
+                            load_reference_checkpoint, load_reference_state_dict, read_joints, read_local,
+                            read_weighted)
 from adapter.paths import shared_dir
 
 SHAPES = shared_dir() / "data" / "reference_checkpoint" / "detnet_state_dict_shapes.json"
@@ -66,6 +67,55 @@ def test_read_joints_takes_location_at_heatmap_argmax():
     np.testing.assert_allclose(joints[0, :, 2].numpy(), 2 * np.arange(21))
     np.testing.assert_allclose(conf.numpy(), 0.9, rtol=1e-6)
     assert peaks[0, 4].tolist() == [(5 * 4 + 1) % 32, 12]
+
+
+def test_read_local_keeps_a_second_blob_out_and_spans_argmax_to_weighted():
+    location = torch.randn(1, 21, 3, 32, 32)
+    h = torch.zeros(1, 21, 32, 32)
+    h[:, :, 10, 10], h[:, :, 10, 11] = 0.9, 0.3  # the peak and a neighbour
+    h[:, :, 30, 2] = 0.5  # a second blob far away
+    near = (0.9 * location[..., 10, 10] + 0.3 * location[..., 10, 11]) / 1.2
+    np.testing.assert_allclose(read_local(h, location, 1).numpy(), near.numpy(), atol=1e-6)
+    np.testing.assert_allclose(read_local(h, location, 0).numpy(), read_joints(h, location)[0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(read_local(h, location, 31).numpy(), read_weighted(h, location).numpy(), atol=1e-6)
+
+
+def test_readout_setting_picks_how_joints_are_read_and_keeps_confidence_and_peaks():
+    torch.manual_seed(0)
+    weighted = build_detnet("light").eval()
+    assert weighted.cfg.readout == "weighted"  # the default for a new model
+    argmax = DetNet(DetNetConfig.from_dict({**weighted.cfg.to_dict(), "readout": "argmax"}))
+    argmax.load_state_dict(weighted.state_dict())
+    argmax.eval()
+    with torch.no_grad():
+        x = torch.rand(2, 3, 128, 128) - 0.5
+        a, w = argmax(x), weighted(x)
+    torch.testing.assert_close(a.joints, read_joints(a.heatmaps, a.location)[0])
+    torch.testing.assert_close(w.joints, read_weighted(w.heatmaps, w.location))
+    assert not torch.allclose(a.joints, w.joints)
+    torch.testing.assert_close(a.confidence, w.confidence)
+    torch.testing.assert_close(a.peaks, w.peaks)
+    with pytest.raises(ValueError, match="read-out"):
+        DetNetConfig(readout="soft")
+
+
+def test_a_checkpoint_from_before_the_readout_setting_keeps_argmax_and_set_readout_rewrites_it(tmp_path):
+    torch.manual_seed(0)
+    model = build_detnet("light")
+    path = save_checkpoint(tmp_path / "old.pt", model, reference_bone_mm=81.0, history=[{"loss": 1.0}])
+    payload = read_checkpoint(path)
+    del payload["config"]["readout"]  # as every checkpoint written before the setting existed
+    torch.save(payload, path)
+    assert load_checkpoint(path)[0].cfg.readout == "argmax"
+    out = set_readout(path, "weighted", tmp_path / "new.pt")
+    new_model, new_payload = load_checkpoint(out)
+    assert new_model.cfg.readout == "weighted"
+    assert new_payload["reference_bone_mm"] == 81.0 and new_payload["history"] == [{"loss": 1.0}]
+    for key, tensor in model.state_dict().items():
+        torch.testing.assert_close(new_model.state_dict()[key], tensor)
+    assert load_checkpoint(path)[0].cfg.readout == "argmax"  # the source is left as it was
+    with pytest.raises(CheckpointError, match="read-out"):
+        set_readout(path, "soft")
 
 
 @needs_shapes

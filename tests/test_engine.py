@@ -76,8 +76,10 @@ def test_left_hand_is_the_mirror_image_of_a_right_hand(engine, stb):
         np.testing.assert_allclose(b.joints_mm, a.joints_mm * sign, atol=1e-9)
         np.testing.assert_allclose(b.uv[:, 0], (w - 1) - a.uv[:, 0], atol=1e-9)
         np.testing.assert_allclose(b.uv[:, 1], a.uv[:, 1], atol=1e-9)
-    np.testing.assert_allclose(left.fused1, right.fused1 * sign, atol=1e-9)
-    np.testing.assert_allclose(left.fused2, right.fused2 * sign, atol=1e-9)
+    # The fused joints go through the graph's mirrored branch (M R M, the RMS scale) in fp32:
+    # equal to float rounding (a millionth of a millimetre here), not bit for bit.
+    np.testing.assert_allclose(left.fused1, right.fused1 * sign, atol=1e-4)
+    np.testing.assert_allclose(left.fused2, right.fused2 * sign, atol=1e-4)
 
 
 def test_batch_equals_one_by_one_and_hand_scale(engine, stb):

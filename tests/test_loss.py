@@ -78,3 +78,23 @@ def test_delta_and_location_terms_count_where_the_weight_says():
     expected = torch.linalg.vector_norm(location_targets(joints)[:, 9]) / 2
     torch.testing.assert_close(weighted.location, expected)
     assert weighted.location < reference.location
+
+
+def test_readout_term_scores_the_weighted_read_out_and_is_off_by_default():
+    from adapter.detnet import read_weighted
+    from adapter.loss import WEIGHTS, LossWeights
+
+    torch.manual_seed(0)
+    joints = torch.randn(3, 21, 3)
+    hm = torch.rand(3, 21, 32, 32, requires_grad=True)
+    loc = torch.randn(3, 21, 3, 32, 32, requires_grad=True)
+    t = make_targets(joints, heatmaps=torch.rand(3, 21, 32, 32))
+    off = detnet_loss(hm, loc, loc, t)
+    assert float(off.readout) == 0.0 and WEIGHTS.readout == 0.0  # the reference's loss is unchanged
+    on = detnet_loss(hm, loc, loc, t, LossWeights(100.0, 1.0, 10.0, 5.0))
+    expected = torch.linalg.vector_norm(read_weighted(hm, loc) - t.location) / 3
+    torch.testing.assert_close(on.readout, expected)
+    torch.testing.assert_close(on.total, off.total + 5.0 * expected)
+    # it trains the heatmap too (where to put the weight), not only the location maps
+    grad_h, = torch.autograd.grad(on.readout, hm)
+    assert float(grad_h.abs().sum()) > 0.0
