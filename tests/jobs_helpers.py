@@ -21,16 +21,21 @@ def shipped_bundle() -> Path:
 
 def export_synthetic_bundles(out: Path) -> Path:
     """A bundles folder (as `S2DHAND_SHIPPED_BUNDLES_DIR`) whose default is the synthetic-only
-    model, models/pretrained/detnet_light.pt, on the STB layout. The jobs tests adapt on pairs
-    of a synthetic rig; the shipped default is distilled on real crops (8-9 mm worse on the
-    synthetic headsets), and a tiny adaptation of it on 16 synthetic pairs is for the check a
-    coin toss (measured: rejected, 1.7 degrees more disagreement for 0.7 mm better agreement)."""
+    model, models/pretrained/detnet_light.pt with the argmax read-out it was trained with, on
+    the STB layout. The jobs tests adapt on pairs of a synthetic rig for 2 steps and need the
+    check to accept; on 4 held-out pairs that is a coin toss. Measured: the shipped default
+    (distilled on real crops, 8-9 mm worse on the synthetic headsets) was rejected (1.7 degrees
+    more disagreement for 0.7 mm better agreement), and so was detnet_light.pt with the weighted
+    read-out (epipolar error 13.1 px against the baseline's 12.0, nothing better). The check and
+    its rule are tested on their own (tests/test_jobs_check.py); these tests are about the job's life."""
+    from adapter.checkpoint import set_readout
     from adapter.export import main as export_main
 
-    assert export_main(["--checkpoint", str(REPO_ROOT / "models" / "pretrained" / "detnet_light.pt"),
-                        "--layout", "stb", "--rotation", "identity", "--intrinsics", "stb",
-                        "--out", str(out), "--default"]) == 0
-    return out
+    checkpoint = set_readout(REPO_ROOT / "models" / "pretrained" / "detnet_light.pt", "argmax",
+                             out / "detnet_light_argmax.pt")
+    assert export_main(["--checkpoint", str(checkpoint), "--layout", "stb", "--rotation", "identity",
+                        "--intrinsics", "stb", "--out", str(out / "bundles"), "--default"]) == 0
+    return out / "bundles"
 
 
 def render_pairs(out: Path, frames: int = 20, rig: str = "headset2", seed: int = 3) -> tuple[Path, dict]:

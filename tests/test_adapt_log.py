@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 import sys
 from pathlib import Path
 
@@ -51,6 +52,9 @@ def seed0_model(path: Path) -> Path:
 
     torch.manual_seed(0)
     model = build_detnet("light")
+    # The fixture was recorded with the argmax read-out, DetNet's only one then; a new model's
+    # default is the weighted one (adapter.detnet), another behaviour on purpose.
+    model.cfg = replace(model.cfg, readout="argmax")
     with torch.no_grad():  # hand-sized joints that vary from image to image, not all near 0
         head = model.lmap_0.prediction
         head.weight.mul_(400.0)

@@ -209,7 +209,7 @@ def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs, 
     try:
         with server.client() as c:
             job = _wait(c, job_id, lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
-            assert job["state"] == "done", job  # the check accepted it (tiny run: see bench_check for the figures)
+            assert job["state"] == "done", (job.get("check") or {}).get("reasons", job)  # the check accepted it (tiny run: see bench_check for the figures)
             assert job["attempts"] == 2 and job["progress"]["step"] == job["progress"]["total"]
             new = job["bundle"]
             assert job["check"]["accepted"] and job["check"]["new"]["epipolar_px"] is not None
