@@ -2,6 +2,9 @@
 views are fused, measured on every data set there is, with no training.
 
     .venv/bin/python docs/results/diagnostics/readout.py            # writes docs/results/readout.{json,md}
+    .venv/bin/python docs/results/diagnostics/readout.py --models "previous default=runs/real/distill_fused_rehearsal/detnet_light.pt" \
+        "shipped real=models/pretrained/detnet_light_real.pt" "synthetic cross=models/pretrained/detnet_light.pt" \
+        "synthetic in-domain=models/pretrained/detnet_light_indomain.pt"
 
 Read-outs (adapter.detnet): `argmax` (DetNet's, the paper's: the location maps at the heatmap
 argmax), `local1` / `local2` / `local3` (heatmap-weighted over a 3x3 / 5x5 / 7x7 window around
@@ -212,13 +215,16 @@ def markdown(report: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--synthetic-limit", type=int, default=400)
+    p.add_argument("--models", nargs="+", metavar="NAME=PATH", default=None,
+                   help="checkpoints to score (default: the three shipped ones)")
     args = p.parse_args(argv)
+    chosen = dict(m.split("=", 1) for m in args.models) if args.models else MODELS
     from bench.common import machine
 
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     t0 = time.perf_counter()
     models = {}
-    for name, path in MODELS.items():
+    for name, path in chosen.items():
         model, payload = load_checkpoint(ROOT / path)
         models[name] = (model, float(payload.get("reference_bone_mm", 80.0)))
     report = {"machine": machine(), "real": real_capture(models), "stb": stb(models),
