@@ -6,6 +6,7 @@ interrupted save never leaves a half-written checkpoint behind."""
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -73,9 +74,8 @@ def set_readout(path: str | Path, readout: str, out: str | Path | None = None) -
     atomically to `out` (default: in place). Returns the path written."""
     if readout not in READOUTS:
         raise CheckpointError(f"unknown read-out {readout!r}; expected one of {READOUTS}")
-    payload = read_checkpoint(path)
-    model, _ = load_checkpoint(path)  # checks the weights before anything is written
-    model.cfg = DetNetConfig.from_dict({**payload["config"], "readout": readout})
+    model, payload = load_checkpoint(path)  # checks the weights before anything is written
+    model.cfg = replace(model.cfg, readout=readout)
     extra = {k: v for k, v in payload.items() if k not in ("format", "config", "state_dict")}
     return save_checkpoint(Path(out or path), model, **extra)
 

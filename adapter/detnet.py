@@ -224,9 +224,7 @@ def read_local(heatmaps: torch.Tensor, location: torch.Tensor, radius: int = 2) 
     near_col = (grid[None, None, :] - col[..., None]).abs() <= radius  # (B, J, S) over columns
     near_row = (grid[None, None, :] - row[..., None]).abs() <= radius  # over rows
     window = near_row[..., :, None] & near_col[..., None, :]
-    w = heatmaps * window.to(heatmaps.dtype)
-    w = w / w.sum((-2, -1), keepdim=True).clamp(min=1e-12)
-    return (location * w[:, :, None]).sum((-2, -1))
+    return read_weighted(heatmaps * window.to(heatmaps.dtype), location)
 
 
 def _gather(location: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -40,8 +40,8 @@ sys.path.insert(0, str(ROOT))
 from adapter.checkpoint import load_checkpoint  # noqa: E402
 from adapter.detnet import read_joints, read_local, read_weighted  # noqa: E402
 from handpose.crop import normalise_image  # noqa: E402
-from handpose.geometry import fuse, kabsch, mean_rotation, rotation_angle, wrist_align  # noqa: E402
-from handpose.metrics import align_prediction, joint_errors  # noqa: E402
+from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align  # noqa: E402
+from handpose.metrics import dual_m, joint_errors, mono_m  # noqa: E402
 from handpose.pose import to_millimetres, unmirror_joints  # noqa: E402
 
 READOUTS = ("argmax", "local1", "local2", "local3", "weighted")
@@ -76,7 +76,8 @@ def read_all(model, crops: np.ndarray, left: bool, bone_mm: float) -> dict[str, 
 
 
 def fusion_conf(c1: np.ndarray, c2: np.ndarray, rule: str) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Per-joint weights for handpose.geometry.fuse (w1 = a / (a + b)) of one fusion rule."""
+    """Per-joint weights (a, b) of one fusion rule, as handpose.metrics.dual_m takes them
+    (w1 = a / (a + b))."""
     if rule == "average":
         return None, None
     if rule == "linear":
@@ -89,27 +90,18 @@ def fusion_conf(c1: np.ndarray, c2: np.ndarray, rule: str) -> tuple[np.ndarray |
     raise ValueError(rule)
 
 
-def dual(j1, j2, g1, g2, r, c1, c2) -> float:
-    """Dual-M (handpose.metrics.dual_m) with explicit fusion weights."""
-    p1, p2 = align_prediction(j1, g1), align_prediction(j2, g2)
-    f1, f2 = fuse(p1, p2, r, c1, c2)
-    e1 = np.linalg.norm(f1 - wrist_align(g1), axis=-1).mean()
-    e2 = np.linalg.norm(f2 - wrist_align(g2), axis=-1).mean()
-    return float((e1 + e2) / 2)
-
-
 def pair_scores(v1: dict, v2: dict, g1, g2, r_true) -> dict:
     out = {}
     for rd in READOUTS:
         j1, j2 = v1[rd]["joints"], v2[rd]["joints"]
         c1, c2 = v1[rd]["conf"], v2[rd]["conf"]
         r_paper = mean_rotation(kabsch(j1, j2))
-        row = {"mono": float((joint_errors(j1, g1).mean() + joint_errors(j2, g2).mean()) / 2),
+        row = {"mono": mono_m(j1, j2, g1, g2),
                "r_paper_error_deg": float(rotation_angle(r_paper, r_true))}
         for fu in FUSIONS:
             w1, w2 = fusion_conf(c1, c2, fu)
-            row[f"dual_{fu}_paper_r"] = dual(j1, j2, g1, g2, r_paper, w1, w2)
-            row[f"dual_{fu}_true_r"] = dual(j1, j2, g1, g2, r_true, w1, w2)
+            row[f"dual_{fu}_paper_r"] = dual_m(j1, j2, g1, g2, r_paper, w1, w2)
+            row[f"dual_{fu}_true_r"] = dual_m(j1, j2, g1, g2, r_true, w1, w2)
         out[rd] = row
     return out
 
