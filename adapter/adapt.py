@@ -47,6 +47,7 @@ from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
 from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
     precision_trial, resolve_device, resumed_precision, step_loss
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch
+from handpose.crop import LABEL_FRAMES
 from handpose.geometry import rotation_angle
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
@@ -99,6 +100,10 @@ class AdaptConfig:
     bone_norm: bool = setting(True, "location targets divided by their own 0 -> 9 bone, as DetNet's are "
                               "(--no-bone-norm: the pseudo-labels as they are)")
     freeze_bn: bool = setting(False, "keep the student's BatchNorm statistics, the pre-trained ones, never updated")
+    frame: str = setting("camera", "where the views' joints are related: camera (the paper's: as the network gives "
+                         "them) or ray (taken as each crop's ray frame and rotated to its camera with the "
+                         "crop's intrinsics and box before R, the merge and the refinement, the labels rotated "
+                         "back; needs a generated set: docs/results/crop_ray.md)", choices=LABEL_FRAMES)
     precision: str = setting("auto", "fp32, bf16 autocast, or auto: fp32 where bf16 is not native, else "
                              "the faster of the two on the first batch whose loss matches (adapter.runtime)",
                              choices=PRECISIONS)
@@ -126,6 +131,8 @@ class AdaptConfig:
             raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.frame not in LABEL_FRAMES:
+            raise ConfigError(f"frame must be one of {LABEL_FRAMES}, got {self.frame!r}")
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -140,7 +147,7 @@ def config_record(cfg: AdaptConfig) -> dict:
 
 # Settings added after runs were first recorded; their defaults are how every run behaved before.
 _ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
-          "max_skipped", "device", "compile", "threads")
+          "max_skipped", "device", "compile", "threads", "frame")
 _BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")
@@ -225,6 +232,18 @@ def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Ten
     return unit * torch.maximum(own.confidence, other.confidence)[..., None, None]  # "label"
 
 
+def in_camera(view: TeacherView, rays: torch.Tensor) -> TeacherView:
+    """A view whose joints are in its crops' ray frames, with them rotated to the camera:
+    rays (B, 3, 3) the crops' camera -> ray rotations (rows: J_cam = J_ray @ R). The wrist
+    stays at the origin; confidences, heatmaps and peaks are 2D and unchanged."""
+    return view._replace(joints=view.joints @ rays.to(view.joints.dtype))
+
+
+def to_ray(joints: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """Camera-frame joints (B, 21, 3) into the crops' ray frames (J_ray = J_cam @ R.T)."""
+    return joints @ rays.to(joints.dtype).transpose(-1, -2)
+
+
 def json_number(x: torch.Tensor) -> float | None:
     """A scalar for the JSON log: None (null) where it is inf or NaN, which strict JSON lacks."""
     v = float(x.detach())
@@ -233,14 +252,18 @@ def json_number(x: torch.Tensor) -> float | None:
 
 @torch.no_grad()
 def initial_rotation_from(model: DetNet, pairs: PairSet, n: int, precision: str = "fp32", batch: int = 64,
-                          device: torch.device = torch.device("cpu")) -> torch.Tensor:
-    """Paper step "Initialisation": R0 = mean over the first n pairs of rot(J̄1_i, J̄2_i)."""
+                          device: torch.device = torch.device("cpu"), frame: str = "camera") -> torch.Tensor:
+    """Paper step "Initialisation": R0 = mean over the first n pairs of rot(J̄1_i, J̄2_i)
+    (frame "ray": the joints first rotated from the crops' ray frames to the cameras)."""
     j1s, j2s = [], []
     for start in range(0, min(n, len(pairs)), batch):
         idx = torch.arange(start, min(start + batch, n, len(pairs)))
         x1, x2 = pairs.batch(idx)
-        j1s.append(teacher_predict(model, x1, precision, device).joints)
-        j2s.append(teacher_predict(model, x2, precision, device).joints)
+        v1, v2 = teacher_predict(model, x1, precision, device), teacher_predict(model, x2, precision, device)
+        if frame == "ray":
+            v1, v2 = in_camera(v1, pairs.rays[idx, 0]), in_camera(v2, pairs.rays[idx, 1])
+        j1s.append(v1.joints)
+        j2s.append(v2.joints)
     return s2dhand.initial_rotation(torch.cat(j1s), torch.cat(j2s))
 
 
@@ -315,7 +338,12 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit, cfg.max_skipped)
+    ray = cfg.frame == "ray"
+    pairs = pairs if pairs is not None else load_pairs(cfg.data, cfg.split, cfg.cams, cfg.limit, cfg.max_skipped,
+                                                       rays=ray)
+    if ray and pairs.rays is None:
+        raise ConfigError("adapt --frame ray: these pairs came without their crops' ray rotations "
+                          "(load_pairs(..., rays=True))")
     per_epoch = steps_per_epoch(len(pairs), cfg.batch_size, "pairs")
     torch.manual_seed(cfg.seed)
     student, payload = load_checkpoint(cfg.checkpoint)
@@ -350,7 +378,8 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
             print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
         else:
             t0 = time.perf_counter()
-            r0 = initial_rotation_from(teacher, pairs, cfg.n_init, choice.precision, device=device).double()
+            r0 = initial_rotation_from(teacher, pairs, cfg.n_init, choice.precision, device=device,
+                                       frame=cfg.frame).double()
             r = r0.clone()
             print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
                   f"({time.perf_counter() - t0:.1f} s)")
@@ -377,8 +406,17 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
         if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
             raise TrainingError(f"the teacher's predictions are not finite at epoch {epoch}, step "
                                 f"{step}; {last} holds the last saved state")
-        # 2. pseudo-labels (ABM + RGR) with the current R
-        y1, y2 = labels(index, v1, v2, r)
+        # 2. pseudo-labels (ABM + RGR) with the current R; in the ray frame R relates the
+        # cameras, so the views are rotated to them first and the labels back to each crop
+        if ray:
+            rays1, rays2 = pairs.rays[index, 0], pairs.rays[index, 1]
+            c1v, c2v = in_camera(v1, rays1), in_camera(v2, rays2)
+            y1, y2 = labels(index, c1v, c2v, r)
+            y1, y2 = to_ray(y1, rays1), to_ray(y2, rays2)
+            r_batch = s2dhand.batch_rotation(c1v.joints.double(), c2v.joints.double())
+        else:
+            y1, y2 = labels(index, v1, v2, r)
+            r_batch = s2dhand.batch_rotation(j1.double(), j2.double())
         w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
         targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
                                weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)
@@ -394,8 +432,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
             opt.step()
             # 4. teacher EMA; 5. R EMA on SO(3)
             ema_update(teacher, student, cfg.teacher_momentum)
-            r = s2dhand.update_rotation(r, s2dhand.batch_rotation(j1.double(), j2.double()),
-                                        cfg.rotation_momentum).double()
+            r = s2dhand.update_rotation(r, r_batch, cfg.rotation_momentum).double()
         shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
         steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
                           "loss": json_number(terms.total),

@@ -2,8 +2,10 @@
 
 Geometric: zoom, in-plane rotation and translation of the 128x128 crop (one affine warp per
 sample, `grid_sample`), applied identically to the 2D labels; the 3D joints are rotated about
-the camera's z axis by the same in-plane angle (exact for a crop on the optical axis, a
-small-angle approximation off it, as in the reference pipelines). Zoom and shift leave the
+the label frame's z axis by the same in-plane angle: with camera-frame labels that is exact
+for a crop on the optical axis only and off by up to the crop ray's tilt elsewhere (as in the
+reference pipelines); with ray-frame labels (`pretrain --label-frame ray`) z is the crop's
+own ray, about which the in-plane rotation of the crop turns the hand. Zoom and shift leave the
 root-relative, scale-free 3D targets unchanged. Photometric: contrast, brightness, per-channel
 gain (colour cast), grayscale (headset cameras are monochrome), blur and sensor noise.
 Colour-camera extras aimed at the synthetic-to-real gap (issue 20, 3(b); off by default, and

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from handpose.crop import INPUT_SIZE, crop_to_full, heatmap_to_crop
+from handpose.crop import INPUT_SIZE, LABEL_FRAMES, crop_to_full, heatmap_to_crop, ray_to_camera
 from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
 from handpose.metrics import AUC_RANGE_MM, dual_m, joint_errors, mono_m, pck, pck_auc
 from handpose.skeleton import JOINT_NAMES, mirror_joints, mirror_uv
@@ -133,11 +133,15 @@ def evaluate_predictions(cams: dict[str, CameraPredictions]) -> dict:
 @torch.no_grad()
 def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
                   batch_size: int = 64, cameras: list[str] | None = None,
-                  device: str = "cpu") -> dict[str, CameraPredictions]:
+                  device: str = "cpu", frame: str = "camera") -> dict[str, CameraPredictions]:
     """Predict every crop of a split once (fp32, on `device`: cpu, cuda, cuda:N), grouped
     by camera. Left hands are mirrored into the network by the loader; predictions and
     labels are mirrored back to the true camera frame here, so pairs can be related by the
-    rig's rotation."""
+    rig's rotation. `frame`: what the network's joints are taken to be in: 'camera' (as they
+    come), or 'ray': the crop's ray frame, rotated to the camera frame with each crop's K and
+    box (handpose.crop.crop_ray_rotation; a device that knows its intrinsics can do this)."""
+    if frame not in LABEL_FRAMES:
+        raise ValueError(f"unknown frame {frame!r}; expected one of {LABEL_FRAMES}")
     from adapter.data.datasets import SingleViewDataset
     from adapter.runtime import resolve_device
 
@@ -156,6 +160,8 @@ def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
             gt = np.asarray(it["joints"], dtype=np.float64)
             if it.get("mirrored", False):
                 j, gt, uv = mirror_joints(j), mirror_joints(gt), mirror_uv(uv, INPUT_SIZE)
+            if frame == "ray":  # (after un-mirroring: the rotation is the captured crop's)
+                j = ray_to_camera(j, np.asarray(it["ray_rotation"], dtype=np.float64))
             uv_full = crop_to_full(uv, ds.ann["crop_affine"][row].astype(np.float64))
             rows.setdefault(str(it["camera"]), []).append(
                 (int(it["frame"]), j, c, gt, np.asarray(it["visible"]), uv_full, ds.ann["K"][row]))
@@ -165,6 +171,14 @@ def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
         cams[cam] = CameraPredictions(*(np.stack([t[k] for t in r]) for k in range(6)),
                                       K=np.asarray(r[0][6], dtype=np.float64))
     return cams
+
+
+def trained_frame(payload: dict) -> str:
+    """The frame a checkpoint's joints are in: its adaptation's --frame, else its
+    pre-training's --label-frame; camera for checkpoints that say neither (all of them were
+    trained on camera-frame labels)."""
+    adapted = (payload.get("adapt_config") or {}).get("frame")
+    return adapted or (payload.get("pretrain_config") or {}).get("label_frame", "camera")
 
 
 def markdown_table(reports: dict[str, dict], title: str) -> str:
@@ -194,16 +208,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="output path without extension (.json, .md)")
     p.add_argument("--title", default=None)
     p.add_argument("--device", default="cpu", help="where to predict: cpu, cuda, cuda:N (default: %(default)s)")
+    p.add_argument("--frame", choices=LABEL_FRAMES, default=None,
+                   help="the network's joints are in the camera frame, or in each crop's ray frame and "
+                        "rotated to the camera with the crop's K and box (default: the frame the model "
+                        "was trained in, camera if it does not say)")
     a = p.parse_args(argv)
     from adapter.runtime import resolve_device
 
     resolve_device(a.device)  # an unavailable device is refused before the model and data are read
     model, payload = load_checkpoint(a.checkpoint)
+    frame = a.frame or trained_frame(payload)
     reports = {}
     for root in a.data:
-        reports[Path(root).name] = evaluate_predictions(predict_split(model, root, a.split, device=a.device))
+        reports[Path(root).name] = evaluate_predictions(
+            predict_split(model, root, a.split, device=a.device, frame=frame))
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    record = {"checkpoint": str(a.checkpoint), "split": a.split, "trunk": model.cfg.trunk, "reports": reports}
+    record = {"checkpoint": str(a.checkpoint), "split": a.split, "trunk": model.cfg.trunk, "frame": frame,
+              "reports": reports}
     a.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
     table = markdown_table(reports, a.title or f"{a.checkpoint.name} on {a.split}")
     a.out.with_suffix(".md").write_text(table)

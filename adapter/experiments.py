@@ -83,7 +83,8 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     t0 = time.perf_counter()
     checkpoint, root, cams = cfg.checkpoint, cfg.data, cfg.cams
     model, _ = load_checkpoint(checkpoint)
-    preds = predict_split(model, root, "test", cameras=list(cams), device=cfg.device)
+    # --frame ray: the baseline is read in the ray frame too, so a cell compares like with like
+    preds = predict_split(model, root, "test", cameras=list(cams), device=cfg.device, frame=cfg.frame)
     before = evaluate_pair(preds[cams[0]], preds[cams[1]])
     try:
         summary = adapt(cfg, resume=True)
@@ -93,7 +94,7 @@ def run_cell(path: Path, setting: str, cfg: AdaptConfig, variant: str = "") -> d
     if not summary["finished"]:
         raise KeyboardInterrupt("adaptation interrupted")
     adapted, payload = load_checkpoint(summary["checkpoint"])
-    preds = predict_split(adapted, root, "test", cameras=list(cams), device=cfg.device)
+    preds = predict_split(adapted, root, "test", cameras=list(cams), device=cfg.device, frame=cfg.frame)
     after = evaluate_pair(preds[cams[0]], preds[cams[1]], r_learned=payload["rotation"].numpy())
     cell = {"setting": setting, "headset": Path(root).name, "pair": pair_name(*cams), "variant": variant,
             "baseline": before, "s2dhand": after, "adapt_seconds": summary["adapt_seconds"],

@@ -419,7 +419,13 @@ def estimate_rotation_on(model: DetNet, root: str, split: str, cams: tuple[str, 
 
 def project_source(path: Path, layout: str | None, rotation: str | None) -> Source:
     """A checkpoint of this project: pre-trained (R given) or adapted (R from its state)."""
+    from adapter.evaluate import trained_frame
+
     model, payload = load_checkpoint(path)
+    if trained_frame(payload) != "camera":
+        raise BundleError(f"{path} gives joints in each crop's ray frame (trained or adapted with --frame "
+                          "ray); a bundle's graph relates camera-frame joints and serving knows no crop "
+                          "intrinsics yet: export a camera-frame model", path)
     bone = float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM))
     prov: dict[str, Any] = {"source_checkpoint": path.name, "source_sha256": file_sha256(path),
                             "trunk_config": model.cfg.to_dict()}

@@ -19,12 +19,14 @@ from adapter.data.pairs import MAX_SKIPPED
 class PairSet:
     """Unlabeled pairs in memory: images1, images2 (N, 3, S, S) uint8; frame ids (N,);
     skipped: the source's pairs left out (a folder's unmatched or unreadable files), each
-    {"name", "file", "reason"}."""
+    {"name", "file", "reason"}; rays (N, 2, 3, 3) float64, each view's camera -> crop-ray-frame
+    rotation (`handpose.crop.crop_ray_rotation`), only where asked for (`adapt --frame ray`)."""
 
     images1: torch.Tensor
     images2: torch.Tensor
     frames: np.ndarray
     skipped: list[dict] = field(default_factory=list)
+    rays: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.images1.shape[0]
@@ -46,24 +48,34 @@ def open_pairs(root: str, split: str, cams: tuple[str, str], max_skipped: float 
 
 
 def load_pairs(root: str, split: str, cams: tuple[str, str], limit: int = 0,
-               max_skipped: float = MAX_SKIPPED) -> PairSet:
-    """Decode the unlabeled pairs of one camera pair into memory (see `open_pairs`)."""
+               max_skipped: float = MAX_SKIPPED, rays: bool = False) -> PairSet:
+    """Decode the unlabeled pairs of one camera pair into memory (see `open_pairs`); with
+    `rays`, also each view's crop-ray rotation, which needs the crops' intrinsics and boxes
+    (a generated headset set has them; a folder of pairs does not: ConfigError)."""
     ds = open_pairs(root, split, cams, max_skipped)
+    if rays and not hasattr(ds, "ray_rotations"):
+        from adapter.errors import ConfigError
+
+        raise ConfigError(f"{root}: the ray frame needs each crop's intrinsics and box, which a folder of "
+                          "pairs does not give; adapt it in the camera frame (--frame camera)")
     skipped = [{"name": p.name, "file": str(p.path), "reason": p.reason} for p in getattr(ds, "skipped", [])]
     if skipped:
         print(f"skipped {len(skipped)} unusable pair(s) of {root} (listed in the log); first: {skipped[0]['reason']}")
     n = len(ds) if not limit else min(limit, len(ds))
-    im1, im2, frames = [], [], []
+    im1, im2, frames, ray = [], [], [], []
     for i in tqdm(range(n), desc=f"loading pairs {cams[0]}-{cams[1]}", unit="pair", leave=False):
         item = ds[i]
         im1.append(np.round((np.asarray(item["image1"]) + 0.5) * 255.0).astype(np.uint8))
         im2.append(np.round((np.asarray(item["image2"]) + 0.5) * 255.0).astype(np.uint8))
         frames.append(int(item["frame"]))
+        if rays:
+            ray.append(ds.ray_rotations(i))
     if not im1:
         from adapter.data.datasets import DataError
 
         raise DataError(f"no pairs for {cams[0]}-{cams[1]} in {root}/{split}")
-    return PairSet(torch.from_numpy(np.stack(im1)), torch.from_numpy(np.stack(im2)), np.asarray(frames), skipped)
+    return PairSet(torch.from_numpy(np.stack(im1)), torch.from_numpy(np.stack(im2)), np.asarray(frames), skipped,
+                   torch.from_numpy(np.stack(ray)) if rays else None)
 
 
 def pairs_fingerprint(pairs: PairSet) -> str:

@@ -37,6 +37,7 @@ from adapter.probe import PooledProbe, probe_loss, trunk_features
 from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
     precision_trial, resolve_device, resumed_precision, step_loss
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch, stop_on_signal
+from handpose.crop import LABEL_FRAMES
 from handpose.geometry import bone_length
 
 __all__ = ["PretrainConfig", "CropSet", "load_crops", "lr_factor", "pretrain", "parse_args", "main",
@@ -61,6 +62,10 @@ class PretrainConfig:
                              choices=PRECISIONS)
     device: str = setting("cpu", "where to train: cpu, cuda, cuda:N")
     compile: bool = setting(False, "torch.compile the step's forward and loss (about a minute to compile)")
+    label_frame: str = setting("camera", "the frame of the 3D targets: camera (as captured) or ray (rotated "
+                               "into each crop's ray frame, handpose.crop.crop_ray_rotation: what the crop "
+                               "shows; the model's joints then need the crop's K and box to reach the camera)",
+                               choices=LABEL_FRAMES)
     augment: bool = setting(True, "augmentation (the --aug-* settings)")
     seed: int = setting(0, "seed of the initialisation, batch order and augmentation")
     limit: int = setting(0, "use only the first N crops (0: all); for tests and quick looks")
@@ -100,13 +105,14 @@ class CropSet:
         return x, self.uv[index], self.joints[index]
 
 
-def load_crops(roots: tuple[str, ...], split: str, limit: int = 0) -> CropSet:
-    """Decode every crop of `split` in each dataset root into memory."""
+def load_crops(roots: tuple[str, ...], split: str, limit: int = 0, label_frame: str = "camera") -> CropSet:
+    """Decode every crop of `split` in each dataset root into memory, the joints in
+    `label_frame` (SingleViewDataset)."""
     from adapter.data.datasets import SingleViewDataset
 
     images, uvs, joints = [], [], []
     for root in roots:
-        ds = SingleViewDataset(root, split, mirror_left=True)
+        ds = SingleViewDataset(root, split, mirror_left=True, label_frame=label_frame)
         n = len(ds) if not limit else min(limit - len(images), len(ds))
         for i in tqdm(range(n), desc=f"loading {root}/{split}", unit="crop", leave=False):
             item = ds[i]
@@ -138,7 +144,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    crops = crops if crops is not None else load_crops(cfg.data, cfg.split, cfg.limit)
+    crops = crops if crops is not None else load_crops(cfg.data, cfg.split, cfg.limit, cfg.label_frame)
     per_epoch = steps_per_epoch(len(crops), cfg.batch_size, "crops")
     # Millimetres for the scale-free output: the median reference bone of the training hands.
     bone_mm = float(np.median(bone_length(crops.joints.numpy())))

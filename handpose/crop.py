@@ -12,6 +12,9 @@ import numpy as np
 INPUT_SIZE = 128
 HEATMAP_SIZE = 32
 NORMALISATION = {"scale": 1.0 / 255.0, "offset": -0.5}  # x = pixel * scale + offset
+# The frames a crop's 3D joints can be expressed in: the camera's, or the crop's ray frame
+# (`crop_ray_rotation`).
+LABEL_FRAMES = ("camera", "ray")
 
 
 def normalise_image(image: np.ndarray) -> np.ndarray:
@@ -109,3 +112,43 @@ def full_image_box(height: int, width: int) -> np.ndarray:
     # so a crop-sized image maps onto the crop pixel for pixel (no half-pixel resampling).
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     return np.array([cx - side / 2.0, cy - side / 2.0, cx + side / 2.0, cy + side / 2.0])
+
+
+def crop_ray_rotation(K: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The rotation from a camera's frame to its crop's ray frame: the virtual camera that
+    looks straight through the crop's centre. K (..., 3, 3) the full image's intrinsics;
+    box (..., 4) the crop's (x0, y0, x1, y1) in full-image px. Returns R (..., 3, 3) with
+    R @ ray = +z for the crop-centre ray, the smallest such rotation (its axis is
+    perpendicular to both, so the image's up stays up for a crop on either axis).
+
+    Why it matters: a crop shows the hand as seen along its ray, not along the optical axis;
+    a hand at the edge of a wide camera (the headsets' are 104 deg across) is seen about 45
+    deg off axis, and the crop alone cannot say by how much. Joints in the ray frame are what
+    the crop determines; x_cam = R.T @ x_ray takes them back (`ray_to_camera`).
+    Mirroring commutes with it: with M = diag(-1, 1, 1), the mirrored crop's rotation is
+    M R M, so a left hand's x can be negated before or after.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    centre = np.stack([(box[..., 0] + box[..., 2]) / 2.0, (box[..., 1] + box[..., 3]) / 2.0,
+                       np.ones(box.shape[:-1])], -1)
+    ray = np.einsum("...ij,...j->...i", np.linalg.inv(K), centre)
+    ray = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+    # Rodrigues for the rotation taking unit r to z: v = r x z, R = I + [v]x + [v]x^2 / (1 + r.z);
+    # a camera ray has r.z > 0, so the denominator stays above 1.
+    x, y, z = ray[..., 0], ray[..., 1], ray[..., 2]
+    zero = np.zeros_like(x)
+    vx = np.stack([np.stack([zero, zero, -x], -1), np.stack([zero, zero, -y], -1),
+                   np.stack([x, y, zero], -1)], -2)  # [v]x for v = (y, -x, 0)
+    return np.eye(3) + vx + vx @ vx / (1.0 + z)[..., None, None]
+
+
+def ray_to_camera(joints: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Joints (..., 21, 3) in a crop's ray frame -> the camera frame, with that crop's
+    `crop_ray_rotation` (..., 3, 3) (rows: J_cam = J_ray @ R)."""
+    return np.asarray(joints) @ np.asarray(rotation)
+
+
+def camera_to_ray(joints: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The inverse of `ray_to_camera`: J_ray = J_cam @ R.T."""
+    return np.asarray(joints) @ np.swapaxes(np.asarray(rotation), -1, -2)

@@ -19,7 +19,7 @@ from adapter.data.datasets import (ASSEMBLYHANDS_TO_PROJECT, AssemblyHandsDatase
 from handpose.skeleton import mirror_uv
 
 RIGS = Path(__file__).resolve().parents[1] / "rigs"
-SINGLE_KEYS = {"image", "joints", "uv", "visible", "side", "camera", "frame", "mirrored"}
+SINGLE_KEYS = {"image", "joints", "uv", "visible", "side", "camera", "frame", "mirrored", "ray_rotation"}
 PAIR_KEYS = {"image1", "image2", "side", "frame", "cam1", "cam2", "mirrored"}
 PAIR_LABELS = {"joints1", "joints2", "uv1", "uv2", "visible1", "visible2", "K1", "K2",
                "crop_affine1", "crop_affine2"}

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from handpose.crop import INPUT_SIZE
+from handpose.crop import INPUT_SIZE, LABEL_FRAMES, camera_to_ray, crop_ray_rotation
 
 from .loading import DataError, mirror_image, mirror_labels, read_image, to_tensor
 from .rig import parse_rig, relative_rotation
@@ -73,10 +73,16 @@ class SingleViewDataset(Dataset):
     mirror_left: left hands are flipped to right ones (`mirror_image`, `mirror_labels`)
     and `mirrored` is True.
     cameras: keep only these camera names (e.g. one camera of a headset set).
+    label_frame: 'camera' (joints as captured) or 'ray': the joints rotated into the crop's
+    ray frame (`handpose.crop.crop_ray_rotation` of the crop's K and box), the frame the
+    crop itself determines; the rotation is also given as `ray_rotation` (3, 3) float64.
     """
 
     def __init__(self, root: str | Path, split: str, mirror_left: bool = True,
-                 cameras: list[str] | None = None):
+                 cameras: list[str] | None = None, label_frame: str = "camera"):
+        if label_frame not in LABEL_FRAMES:
+            raise ValueError(f"unknown label frame {label_frame!r}; expected one of {LABEL_FRAMES}")
+        self.label_frame = label_frame
         self.root = Path(root)
         self.meta = read_meta(self.root)
         self.split = split
@@ -98,6 +104,9 @@ class SingleViewDataset(Dataset):
             raise DataError(f"image is {img.shape[:2]}, expected {INPUT_SIZE}x{INPUT_SIZE}: "
                             f"{self.root / str(a['image'][r])}")
         joints = a["joints_cam"][r].astype(np.float32)
+        ray_rotation = crop_ray_rotation(a["K"][r], a["box"][r])
+        if self.label_frame == "ray":
+            joints = camera_to_ray(joints.astype(np.float64), ray_rotation).astype(np.float32)
         uv = a["uv"][r].astype(np.float32)
         side = str(a["side"][r])
         mirrored = self.mirror_left and side == "left"
@@ -107,7 +116,7 @@ class SingleViewDataset(Dataset):
         return {"image": to_tensor(img), "joints": torch.from_numpy(joints),
                 "uv": torch.from_numpy(uv), "visible": torch.from_numpy(a["visible"][r].copy()),
                 "side": side, "camera": str(a["camera"][r]), "frame": int(a["frame"][r]),
-                "mirrored": mirrored}
+                "mirrored": mirrored, "ray_rotation": torch.from_numpy(ray_rotation)}
 
 
 def headset_cameras(root: str | Path) -> list[str]:
@@ -172,6 +181,19 @@ class PairDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.pairs)
+
+    def ray_rotations(self, i: int) -> np.ndarray:
+        """(2, 3, 3) float64: each view's `crop_ray_rotation` (camera -> the crop's ray frame)
+        from its intrinsics and crop box, camera parameters rather than labels (the ray frame
+        of a mirrored pair's crops is M R M). Kept out of the items: S2DHand proper reads no
+        camera parameter; `adapt --frame ray` asks for these."""
+        a = self.ann
+        side = str(a["side"][self.pairs[i][0]])
+        out = np.stack([crop_ray_rotation(a["K"][r], a["box"][r]) for r in self.pairs[i]])
+        if self.mirror_left and side == "left":
+            m = np.diag([-1.0, 1.0, 1.0])
+            out = m @ out @ m
+        return out
 
     def _view(self, r: int, mirrored: bool):
         a = self.ann
