@@ -97,6 +97,8 @@ class AdaptConfig:
     loss_heatmap: float = setting(WEIGHTS.heatmap, "weight of the loss's heatmap term (0: left out)")
     loss_delta: float = setting(WEIGHTS.delta, "weight of the delta (bone direction) term")
     loss_location: float = setting(WEIGHTS.location, "weight of the location term")
+    loss_readout: float = setting(WEIGHTS.readout, "weight of the read-out term (the joints as DetNet reads them "
+                                  "against the pseudo-labels; adapter.loss; 0: the paper's loss)")
     bone_norm: bool = setting(True, "location targets divided by their own 0 -> 9 bone, as DetNet's are "
                               "(--no-bone-norm: the pseudo-labels as they are)")
     freeze_bn: bool = setting(False, "keep the student's BatchNorm statistics, the pre-trained ones, never updated")
@@ -136,7 +138,7 @@ class AdaptConfig:
 
     @property
     def loss_weights(self) -> LossWeights:
-        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location)
+        return LossWeights(self.loss_heatmap, self.loss_delta, self.loss_location, self.loss_readout)
 
 
 def config_record(cfg: AdaptConfig) -> dict:
@@ -147,7 +149,7 @@ def config_record(cfg: AdaptConfig) -> dict:
 
 # Settings added after runs were first recorded; their defaults are how every run behaved before.
 _ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
-          "max_skipped", "device", "compile", "threads", "frame")
+          "max_skipped", "device", "compile", "threads", "frame", "loss_readout")
 _BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")

@@ -166,3 +166,13 @@ def test_a_periodic_save_resumes_mid_epoch_bit_for_bit(tmp_path):
     for key, t in a["state_dict"].items():
         assert torch.equal(t, b["state_dict"][key]), key
     assert torch.equal(a["rotation"], b["rotation"])
+
+
+def test_adaptation_can_add_the_readout_term_and_old_records_read_without_it():
+    from adapter.adapt import AdaptConfig, config_record, stored_config
+
+    assert AdaptConfig().loss_weights.readout == 0.0  # the paper's loss by default
+    assert AdaptConfig(loss_readout=30.0).loss_weights.readout == 30.0
+    old = {k: v for k, v in config_record(AdaptConfig()).items() if k not in ("loss_readout", "frame")}
+    restored = stored_config(old)
+    assert restored["loss_readout"] == 0.0 and restored["frame"] == "camera"
