@@ -282,7 +282,8 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: flo
 LabelFn = Callable[[torch.Tensor, TeacherView, TeacherView, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 """A pseudo-label function: (the batch's indices into the pairs (B,), the teacher on view 1,
 on view 2, the current R (3, 3) float64, x2 = R @ x1) -> labels (y1, y2), each (B, 21, 3)
-root-relative in the teacher's scale-free unit. The paper's is `paper_labels(cfg)`; a
+root-relative in the teacher's scale-free unit. Views and labels are in the camera frames
+(with --frame ray, `adapt` rotates the views there first and the labels back after). The paper's is `paper_labels(cfg)`; a
 diagnosis may put others in (docs/results/diagnostics/in_domain_cell.py: oracle labels)."""
 
 
