@@ -511,9 +511,23 @@ def _carried(previous: dict, done: set[tuple[str, str]]) -> tuple[dict, dict]:
     return rows, gains
 
 
+def capture_crops(capture, ref, root: Path) -> tuple[dict[int, np.ndarray], dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """The frames of each camera c with a detector box, an image and a valid reference
+    ({c: (F_c,)}), and their crops with the crops' affines ({c: ((F_c, 128, 128, 3) uint8,
+    (F_c, 2, 3) full-image px -> crop px)}), cut as every method here gets them."""
+    from adapter.data.real_pairs import available_frames, crop_frame
+
+    cams_frames = {c: np.array([f for f in available_frames(capture, root, c) if ref.valid[f]])
+                   for c in range(len(capture.cams))}
+    crops = {}
+    for c, frames in cams_frames.items():
+        cut = [crop_frame(capture, root, c, int(f)) for f in frames]
+        crops[c] = (np.stack([x[0] for x in cut]), np.stack([x[1] for x in cut]))
+    return cams_frames, crops
+
+
 def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int = 400) -> int:
-    from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
-        triangulated_reference
+    from adapter.data.real_pairs import images_dir, load_capture, triangulated_reference
     from adapter.runtime import legacy_precision
 
     t0 = time.perf_counter()
@@ -522,11 +536,7 @@ def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int 
     ref = triangulated_reference(capture)
     root = images_dir()
     n = len(capture.cams)
-    cams_frames = {c: np.array([f for f in available_frames(capture, root, c) if ref.valid[f]]) for c in range(n)}
-    crops = {}
-    for c, frames in cams_frames.items():
-        cut = [crop_frame(capture, root, c, int(f)) for f in frames]
-        crops[c] = (np.stack([x[0] for x in cut]), np.stack([x[1] for x in cut]))
+    cams_frames, crops = capture_crops(capture, ref, root)
     print(f"reference: {ref.summary()['frames_valid']} frames, reprojection median "
           f"{ref.summary()['reprojection_px_median']:.1f} px; crops cut ({time.perf_counter() - t0:.0f} s)", flush=True)
     distilled = distilled_models()

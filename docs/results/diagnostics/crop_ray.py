@@ -87,15 +87,12 @@ def synthetic(model, root: Path) -> dict:
     return out
 
 
-def real(path: Path) -> dict | None:
-    """Both readings on the real capture's held-out frames (bench.bench_real's crops and
-    reference); None where the capture is not here."""
-    from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
-        triangulated_reference
-    from bench.bench_real import PAIRS, TRAIN_FRAMES, model_predictions
-    from handpose.crop import INPUT_SIZE, apply_affine, crop_ray_rotation, invert_affine, ray_to_camera
-    from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
-    from handpose.metrics import dual_m, mono_m
+def load_real() -> dict | None:
+    """The real capture once for every model: its reference, bench.bench_real's crops and
+    each crop's ray rotation ({c: (F_c, 3, 3)}); None where the capture is not here."""
+    from adapter.data.real_pairs import images_dir, load_capture, triangulated_reference
+    from bench.bench_real import capture_crops
+    from handpose.crop import INPUT_SIZE, apply_affine, crop_ray_rotation, invert_affine
 
     try:
         capture = load_capture()
@@ -104,21 +101,28 @@ def real(path: Path) -> dict | None:
         print(f"real capture skipped: {e}")
         return None
     ref = triangulated_reference(capture)
-    n = len(capture.cams)
-    cams_frames = {c: np.array([f for f in available_frames(capture, root, c) if ref.valid[f]]) for c in range(n)}
-    crops = {}
-    for c, frames in cams_frames.items():
-        cut = [crop_frame(capture, root, c, int(f)) for f in frames]
-        crops[c] = (np.stack([x[0] for x in cut]), np.stack([x[1] for x in cut]))
-    preds = model_predictions(path, capture, cams_frames, crops)["cams"]
+    cams_frames, crops = capture_crops(capture, ref, root)
     corners = np.array([[-0.5, -0.5], [INPUT_SIZE - 0.5, INPUT_SIZE - 0.5]])
+    rotations = {}
+    for c, (_, affines) in crops.items():
+        boxes = np.stack([apply_affine(invert_affine(a), corners).reshape(4) for a in affines])
+        rotations[c] = crop_ray_rotation(np.broadcast_to(capture.K[c], (len(boxes), 3, 3)), boxes)
+    return {"capture": capture, "ref": ref, "cams_frames": cams_frames, "crops": crops, "rotations": rotations}
+
+
+def real(path: Path, data: dict) -> dict:
+    """Both readings of one checkpoint on the real capture's held-out frames (`load_real`)."""
+    from bench.bench_real import PAIRS, TRAIN_FRAMES, model_predictions
+    from handpose.crop import ray_to_camera
+    from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
+    from handpose.metrics import dual_m, mono_m
+
+    capture, ref, cams_frames = data["capture"], data["ref"], data["cams_frames"]
+    preds = model_predictions(path, capture, cams_frames, data["crops"])["cams"]
     views = {}
-    for c in range(n):
-        frames = cams_frames[c]
+    for c, frames in cams_frames.items():
         keep = frames >= TRAIN_FRAMES[1]  # held out of the distillation
-        boxes = np.stack([apply_affine(invert_affine(a), corners).reshape(4) for a in crops[c][1]])
-        r = crop_ray_rotation(np.broadcast_to(capture.K[c], (len(boxes), 3, 3)), boxes)
-        j = preds[c]["joints"]
+        r, j = data["rotations"][c], preds[c]["joints"]
         views[c] = {"frames": frames[keep], "tilt": _tilt(r)[keep], "gt": ref.joints[c, frames[keep]],
                     "camera": j[keep], "ray": ray_to_camera(j, r)[keep]}
     tilt = np.concatenate([v["tilt"] for v in views.values()])
@@ -129,7 +133,7 @@ def real(path: Path) -> dict | None:
         rows = []
         for a, b in PAIRS:
             va, vb = views[a], views[b]
-            common, ia, ib = np.intersect1d(va["frames"], vb["frames"], return_indices=True)
+            _, ia, ib = np.intersect1d(va["frames"], vb["frames"], return_indices=True)
             j1, j2, g1, g2 = va[reading][ia], vb[reading][ib], va["gt"][ia], vb["gt"][ib]
             r_paper = mean_rotation(kabsch(wrist_align(j1), wrist_align(j2)))
             rows.append((mono_m(j1, j2, g1, g2), dual_m(j1, j2, g1, g2, r_paper),
@@ -189,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     previous = json.loads(a.out.with_suffix(".json").read_text()) if a.out.with_suffix(".json").is_file() else {}
     results = previous.get("results", {})
+    real_data = None if a.no_real else load_real()
     for spec in a.models:
         name, path = spec.split("=", 1)
         model, _ = load_checkpoint(ROOT / path)
@@ -198,11 +203,9 @@ def main(argv: list[str] | None = None) -> int:
             r = results[name][Path(root).name]
             print(f"{name} {Path(root).name}: Mono {r['camera']['mono']:.1f} -> {r['ray']['mono']:.1f} mm, "
                   f"R err {r['camera']['r_error_deg']:.1f} -> {r['ray']['r_error_deg']:.1f} deg", flush=True)
-        if not a.no_real:
-            r = real(ROOT / path)
-            if r is not None:
-                results[name]["real (held-out)"] = r
-                print(f"{name} real: Mono {r['camera']['mono']:.1f} -> {r['ray']['mono']:.1f} mm", flush=True)
+        if real_data is not None:
+            r = results[name]["real (held-out)"] = real(ROOT / path, real_data)
+            print(f"{name} real: Mono {r['camera']['mono']:.1f} -> {r['ray']['mono']:.1f} mm", flush=True)
     record = {"machine": machine(), "seconds": time.perf_counter() - t0, "results": results}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps(record, indent=2, default=str) + "\n")
