@@ -411,15 +411,11 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
                                 f"{step}; {last} holds the last saved state")
         # 2. pseudo-labels (ABM + RGR) with the current R; in the ray frame R relates the
         # cameras, so the views are rotated to them first and the labels back to each crop
+        cam1, cam2 = (in_camera(v1, pairs.rays[index, 0]), in_camera(v2, pairs.rays[index, 1])) if ray else (v1, v2)
+        y1, y2 = labels(index, cam1, cam2, r)
         if ray:
-            rays1, rays2 = pairs.rays[index, 0], pairs.rays[index, 1]
-            c1v, c2v = in_camera(v1, rays1), in_camera(v2, rays2)
-            y1, y2 = labels(index, c1v, c2v, r)
-            y1, y2 = to_ray(y1, rays1), to_ray(y2, rays2)
-            r_batch = s2dhand.batch_rotation(c1v.joints.double(), c2v.joints.double())
-        else:
-            y1, y2 = labels(index, v1, v2, r)
-            r_batch = s2dhand.batch_rotation(j1.double(), j2.double())
+            y1, y2 = to_ray(y1, pairs.rays[index, 0]), to_ray(y2, pairs.rays[index, 1])
+        r_batch = s2dhand.batch_rotation(cam1.joints.double(), cam2.joints.double())
         w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
         targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
                                weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)

@@ -68,6 +68,14 @@ def load_checkpoint(path: str | Path, trunk: str | None = None) -> tuple[DetNet,
     return model.eval(), payload
 
 
+def trained_frame(payload: dict) -> str:
+    """The frame a checkpoint's joints are in: its adaptation's --frame, else its
+    pre-training's --label-frame; camera for checkpoints that say neither (all of them were
+    trained on camera-frame labels)."""
+    adapted = (payload.get("adapt_config") or {}).get("frame")
+    return adapted or (payload.get("pretrain_config") or {}).get("label_frame", "camera")
+
+
 def set_readout(path: str | Path, readout: str, out: str | Path | None = None) -> Path:
     """Rewrite a checkpoint with another read-out (adapter.detnet `readout`): the same weights,
     history and every other entry; only how joints are read from the maps changes. Written

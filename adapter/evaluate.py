@@ -173,14 +173,6 @@ def predict_split(model: torch.nn.Module, root: str | Path, split: str = "test",
     return cams
 
 
-def trained_frame(payload: dict) -> str:
-    """The frame a checkpoint's joints are in: its adaptation's --frame, else its
-    pre-training's --label-frame; camera for checkpoints that say neither (all of them were
-    trained on camera-frame labels)."""
-    adapted = (payload.get("adapt_config") or {}).get("frame")
-    return adapted or (payload.get("pretrain_config") or {}).get("label_frame", "camera")
-
-
 def markdown_table(reports: dict[str, dict], title: str) -> str:
     """Pairs x headsets, Mono-M / Dual-M / R error, like the paper's Table 2."""
     names = list(reports)
@@ -199,7 +191,7 @@ def markdown_table(reports: dict[str, dict], title: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from adapter.checkpoint import load_checkpoint
+    from adapter.checkpoint import load_checkpoint, trained_frame
 
     p = argparse.ArgumentParser(prog="python -m adapter evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", type=Path, required=True)

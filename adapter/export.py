@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from adapter.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint
+from adapter.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint, trained_frame
 from adapter.detnet import DetNet
 from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
                              BundleError, Manifest, rotation_fields, utc_now, valid_bundle_id,
@@ -419,8 +419,6 @@ def estimate_rotation_on(model: DetNet, root: str, split: str, cams: tuple[str, 
 
 def project_source(path: Path, layout: str | None, rotation: str | None) -> Source:
     """A checkpoint of this project: pre-trained (R given) or adapted (R from its state)."""
-    from adapter.evaluate import trained_frame
-
     model, payload = load_checkpoint(path)
     if trained_frame(payload) != "camera":
         raise BundleError(f"{path} gives joints in each crop's ray frame (trained or adapted with --frame "

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from adapter.checkpoint import load_checkpoint, save_checkpoint
+from adapter.checkpoint import load_checkpoint, save_checkpoint, trained_frame
 from adapter.data.__main__ import main as data_cli
 from adapter.data.datasets import SingleViewDataset
 from adapter.detnet import build_detnet
 from adapter.evaluate import main as evaluate_cli
-from adapter.evaluate import predict_split, trained_frame
+from adapter.evaluate import predict_split
 from adapter.pretrain import PretrainConfig, load_crops, pretrain
 from handpose.crop import camera_to_ray, crop_ray_rotation, ray_to_camera
 from handpose.geometry import rotation_angle
