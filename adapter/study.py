@@ -23,6 +23,7 @@ import torch
 
 from adapter import s2dhand
 from adapter.evaluate import CameraPredictions, common_frames, predict_split, true_rotation
+from handpose.crop import LABEL_FRAMES
 from handpose.geometry import kabsch, rotation_angle, wrist_align
 from handpose.metrics import dual_m, joint_errors
 
@@ -31,20 +32,23 @@ N_VALUES = (10, 30, 100, 300, 1000, 1200)
 _FIELDS = ("frames", "pred", "conf", "gt", "visible", "uv", "K")  # CameraPredictions, as cached
 
 
-def cached_predictions(checkpoint: str, root: str, split: str, cache: Path) -> dict[str, CameraPredictions]:
-    """Every camera's predictions on one split, computed once per (checkpoint file's bytes,
-    root, split): the key hashes the checkpoint, so a retrained model never reads stale
-    predictions cached under the same file name."""
+def cached_predictions(checkpoint: str, root: str, split: str, cache: Path,
+                       frame: str = "camera") -> dict[str, CameraPredictions]:
+    """Every camera's predictions on one split, in the camera frame (`frame`: what the
+    network's joints are taken to be in, as in `predict_split`), computed once per
+    (checkpoint file's bytes, root, split, frame): the key hashes the checkpoint, so a
+    retrained model never reads stale predictions cached under the same file name."""
     from adapter.checkpoint import file_sha256, load_checkpoint
 
     digest = file_sha256(checkpoint)[:12]
-    path = cache / f"{Path(checkpoint).stem}-{digest}_{Path(root).name}_{split}.npz"
+    tag = "" if frame == "camera" else f"_{frame}"  # (camera-frame caches keep their old names)
+    path = cache / f"{Path(checkpoint).stem}-{digest}_{Path(root).name}_{split}{tag}.npz"
     if path.exists():
         z = np.load(path)
         cams = sorted({k.split("/")[0] for k in z.files})
         return {c: CameraPredictions(**{f: z[f"{c}/{f}"] for f in _FIELDS}) for c in cams}
     model, _ = load_checkpoint(checkpoint)
-    preds = predict_split(model, root, split)
+    preds = predict_split(model, root, split, frame=frame)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **{f"{c}/{f}": getattr(p, f) for c, p in preds.items() for f in _FIELDS})
     return preds
@@ -120,14 +124,15 @@ def mean_pose_error(c: CameraPredictions) -> float:
     return float(joint_errors(np.broadcast_to(g.mean(0), g.shape), c.gt).mean())
 
 
-def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
-    """Fig. 6 and Fig. 7 data over every camera pair of every headset."""
+def study(checkpoint: str, roots: list[str], cache: Path, frame: str = "camera") -> dict:
+    """Fig. 6 and Fig. 7 data over every camera pair of every headset; `frame` as in
+    `predict_split` (ray: the views related in their cameras, as `adapt --frame ray` does)."""
     from adapter.data.datasets import camera_pairs
 
     pairs, pooled, orientation, mean_pose = [], {}, {}, {}
     for root in roots:
-        adapt_p = cached_predictions(checkpoint, root, "adapt", cache)
-        test_p = cached_predictions(checkpoint, root, "test", cache)
+        adapt_p = cached_predictions(checkpoint, root, "adapt", cache, frame)
+        test_p = cached_predictions(checkpoint, root, "test", cache, frame)
         orientation[Path(root).name] = {cam: float(np.median(orientation_error(c))) for cam, c in adapt_p.items()}
         mean_pose[Path(root).name] = {cam: {"model": float(joint_errors(c.pred, c.gt).mean()),
                                             "mean_pose": float(mean_pose_error(c))} for cam, c in adapt_p.items()}
@@ -155,13 +160,14 @@ def study(checkpoint: str, roots: list[str], cache: Path) -> dict:
     fig6 = [{"n": n, **{k: float(np.mean([next(r[k] for r in p["init_curve"] if r["n"] == n) for p in pairs]))
                         for k in ("paper_r_error_deg", "robust_r_error_deg", "paper_dual_m", "robust_dual_m")}}
             for n in ns]
-    return {"checkpoint": checkpoint, "data": roots, "pairs": pairs, "fig6": fig6, "fig7": fig7,
+    return {"checkpoint": checkpoint, "data": roots, "frame": frame, "pairs": pairs, "fig6": fig6, "fig7": fig7,
             "median_orientation_error_deg": orientation, "model_vs_mean_pose_mm": mean_pose}
 
 
 def markdown(result: dict) -> str:
     lines = [f"Checkpoint `{result['checkpoint']}`, data {', '.join(result['data'])}; "
-             f"{len(result['pairs'])} camera pairs, their `adapt` splits.", "",
+             f"{len(result['pairs'])} camera pairs, their `adapt` splits; the network's joints read in the "
+             f"{result.get('frame', 'camera')} frame.", "",
              "Median per-frame orientation error of the predictions (°, Kabsch angle prediction -> truth): " +
              "; ".join(f"{h} " + ", ".join(f"{c} {v:.0f}" for c, v in cams.items())
                        for h, cams in result["median_orientation_error_deg"].items()), "",
@@ -241,13 +247,19 @@ def plot(result: dict, out: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from adapter.checkpoint import load_checkpoint, trained_frame
+
     p = argparse.ArgumentParser(prog="python -m adapter study", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", nargs="+", required=True, help="headset dataset roots")
     p.add_argument("--out", type=Path, required=True, help="output prefix, e.g. docs/results/study_cross")
     p.add_argument("--cache", type=Path, default=Path("runs/study"), help="prediction cache (not committed)")
+    p.add_argument("--frame", choices=LABEL_FRAMES, default=None,
+                   help="the network's joints are in the camera frame or in each crop's ray frame "
+                        "(default: the frame the model was trained in)")
     a = p.parse_args(argv)
-    result = study(a.checkpoint, a.data, a.cache)
+    frame = a.frame or trained_frame(load_checkpoint(a.checkpoint)[1])
+    result = study(a.checkpoint, a.data, a.cache, frame)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     a.out.with_suffix(".md").write_text(markdown(result))

@@ -189,3 +189,19 @@ def test_ray_frame_needs_crop_geometry_and_a_ray_model_is_not_exported(headset, 
                                 pretrain_config={"label_frame": "ray"})
     with pytest.raises(BundleError, match="ray frame"):
         project_source(ray_model, None, None)
+
+
+def test_the_study_caches_each_frame_apart_and_relates_ray_views_in_the_cameras(headset, random_model, tmp_path):
+    from adapter.study import cached_predictions, study
+
+    cache = tmp_path / "cache"
+    camera = cached_predictions(str(random_model), str(headset), "test", cache)
+    ray = cached_predictions(str(random_model), str(headset), "test", cache, "ray")
+    assert len(list(cache.glob("*.npz"))) == 2  # one file per frame: a ray read never reuses a camera one
+    again = cached_predictions(str(random_model), str(headset), "test", cache, "ray")
+    for name in camera:
+        assert not np.allclose(camera[name].pred, ray[name].pred)
+        np.testing.assert_array_equal(again[name].pred, ray[name].pred)
+        np.testing.assert_array_equal(camera[name].gt, ray[name].gt)
+    result = study(str(random_model), [str(headset)], cache, "ray")
+    assert result["frame"] == "ray" and len(result["pairs"]) == 6

@@ -8,7 +8,8 @@ Ground-truth visibility is read for scoring only.
     .venv/bin/python docs/results/diagnostics/label_quality_by_confidence.py \
         --checkpoint models/pretrained/detnet_light_indomain.pt --data data/h1
 
-Writes docs/results/diagnostics/label_quality_<checkpoint stem>_<headset>.json.
+Writes docs/results/diagnostics/label_quality_<checkpoint stem>_<headset>.json. With a
+ray-frame model the views are rotated to their cameras first (`--frame`, as `adapt --frame ray`).
 """
 
 import argparse
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 
 from adapter import s2dhand
+from adapter.checkpoint import load_checkpoint, trained_frame
 from adapter.data.datasets import camera_pairs
 from adapter.evaluate import common_frames, true_rotation
 from adapter.study import cached_predictions
@@ -28,9 +30,13 @@ p = argparse.ArgumentParser()
 p.add_argument("--checkpoint", default="models/pretrained/detnet_light_indomain.pt")
 p.add_argument("--data", default="data/h1")
 p.add_argument("--cache", type=Path, default=Path("runs/study"))
+p.add_argument("--frame", choices=("camera", "ray"), default=None,
+               help="the frame the network's joints are in (default: the one it was trained in); "
+                    "the views are related and scored in the cameras either way, as adapt does")
 a = p.parse_args()
+frame = a.frame or trained_frame(load_checkpoint(a.checkpoint)[1])
 
-preds = cached_predictions(a.checkpoint, a.data, "adapt", a.cache)
+preds = cached_predictions(a.checkpoint, a.data, "adapt", a.cache, frame)
 rows = {name: {"conf": [], "other": [], "vis": [], "teacher": [], "label": []} for name in ("r0", "true_r")}
 for c1, c2 in camera_pairs(a.data):
     pa, pb = preds[c1], preds[c2]
@@ -46,7 +52,7 @@ for c1, c2 in camera_pairs(a.data):
             rows[name]["teacher"].append(joint_errors(j.numpy(), pr.gt[idx]))
             rows[name]["label"].append(joint_errors(y.numpy(), pr.gt[idx]))
 
-result = {"checkpoint": a.checkpoint, "data": a.data}
+result = {"checkpoint": a.checkpoint, "data": a.data, "frame": frame}
 for name, d in rows.items():
     conf, other, vis, t, y = (np.concatenate(d[k]).ravel() for k in ("conf", "other", "vis", "teacher", "label"))
     w = conf ** 2
