@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))  # bench/ is not an installed package
 OUT = ROOT / "docs" / "results" / "crop_ray"
 BINS = ((0, 20), (20, 30), (30, 40), (40, 90))
 
