@@ -191,6 +191,7 @@ def test_ray_frame_needs_crop_geometry_and_a_ray_model_is_not_exported(headset, 
         project_source(ray_model, None, None)
 
 
+@pytest.mark.slow
 def test_the_study_caches_each_frame_apart_and_relates_ray_views_in_the_cameras(headset, random_model, tmp_path):
     from adapter.study import cached_predictions, study
 
