@@ -8,6 +8,8 @@ errors of equal size, 1 - 1/sqrt(2); 0 for identical ones). Ground truth is read
 
     .venv/bin/python docs/results/diagnostics/view_error_correlation.py \
         --models in=models/pretrained/detnet_light_indomain.pt ray=models/pretrained/detnet_light_indomain_ray.pt
+    .venv/bin/python docs/results/diagnostics/view_error_correlation.py --frame ray \
+        --models "in, ray-read"=models/pretrained/detnet_light_indomain.pt
 
 Writes docs/results/diagnostics/view_error_correlation.json (rows accumulate by name).
 """
@@ -52,11 +54,13 @@ def main() -> None:
     p.add_argument("--models", nargs="+", required=True, help="name=checkpoint (read in the frame it was trained in)")
     p.add_argument("--data", nargs="+", default=["data/h1"])
     p.add_argument("--cache", type=Path, default=Path("runs/study"))
+    p.add_argument("--frame", choices=("camera", "ray"), default=None,
+                   help="read every model's joints in this frame (default: the frame each was trained in)")
     a = p.parse_args()
     result = json.loads(OUT.read_text()) if OUT.exists() else {}
     for spec in a.models:
         name, checkpoint = spec.split("=", 1)
-        frame = trained_frame(load_checkpoint(checkpoint)[1])
+        frame = a.frame or trained_frame(load_checkpoint(checkpoint)[1])
         for root in a.data:
             preds = cached_predictions(checkpoint, root, "adapt", a.cache, frame)
             rows = []
