@@ -69,6 +69,15 @@ def _same_run(cell: dict, setting: str, headset: str, pair: str, config: dict, s
         cell.get("source_sha256") == source_sha256
 
 
+def check_finished_cell(cell: dict, path: Path, checkpoint: str, source_sha256: str) -> None:
+    """Refuse to count a finished cell into a table it no longer belongs to: one made from
+    other pre-trained bytes (the file under the same name replaced since). Cells from before
+    hashes were recorded are taken as they are."""
+    if cell.get("source_sha256") not in (None, source_sha256):
+        raise StaleStateError(f"{path} was made from another pre-trained model than {checkpoint} is now; "
+                              "write this table to another --out, or delete the cell to rerun it")
+
+
 def find_reusable(dirs: list[Path], setting: str, headset: str, pair: str, config: dict,
                   source_sha256: str) -> Path | None:
     for d in dirs:
@@ -211,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         path = cells_dir / f"{name}.json"
         tag = f"[{i + 1}/{len(todo)}] {name}"
         if path.exists():
+            check_finished_cell(json.loads(path.read_text()), path, ck, digests[setting])
             print(f"{tag}: done, skipped")
             continue
         cfg = replace(base, checkpoint=ck, data=root, cams=cams, out=str(a.work / a.out.name / name),

@@ -196,6 +196,17 @@ def test_experiment_runner_skips_finished_cells(tiny_sets, tiny_model, tmp_path,
     capsys.readouterr()
     assert experiments_cli(args) == 0
     assert "done, skipped" in capsys.readouterr().out
+    # other pre-trained bytes for the same setting (a model file replaced since): the finished
+    # cell no longer belongs to the table, and the runner says so instead of counting it
+    from adapter.errors import StaleStateError
+
+    replaced = tmp_path / "replaced.pt"
+    replaced.write_bytes(tiny_model.read_bytes() + b"\0")
+    cell = tmp_path / "table2" / "cells" / "cross_h1_top_left-bottom_right.json"
+    before = cell.read_bytes()
+    with pytest.raises(StaleStateError, match="another pre-trained model"):
+        experiments_cli([a if a != f"cross={tiny_model}" else f"cross={replaced}" for a in args])
+    assert cell.read_bytes() == before  # nothing lost
 
 
 # The experiment runner's bookkeeping needs one batch (--limit 8); fp32 (--precision fp32): the
