@@ -4,9 +4,9 @@ fine-tuning samples, read from the rows crop_ray.py wrote (docs/results/crop_ray
 no model is run here).
 
     .venv/bin/python docs/results/diagnostics/ray_curves.py \
-        --curve in "in:0" "in, ray-trained:6400" "in, ray-trained + 300 steps:16000" \
+        --curve in "in:0" "in, ray-trained:6400" "in, ray-trained + 300 steps:16000" "in, ray-trained + 500 steps:22400" \
         --curve "in, camera targets (control)" "in:0" "in, camera-trained (control):6400" \
-        --curve cross "cross:0" "cross, ray-trained:6400"
+        --curve cross "cross:0" "cross, ray-trained:6400" "cross, ray-trained + 400 steps:19200"
 
 Each point is `row name:samples` (steps x 32). Writes docs/results/ray_curves.md, .json, .png.
 """
