@@ -24,13 +24,14 @@ from adapter.checkpoint import load_checkpoint, trained_frame
 from adapter.data.datasets import camera_pairs
 from adapter.evaluate import common_frames, true_rotation
 from adapter.study import cached_predictions
+from handpose.crop import LABEL_FRAMES
 from handpose.metrics import joint_errors
 
 p = argparse.ArgumentParser()
 p.add_argument("--checkpoint", default="models/pretrained/detnet_light_indomain.pt")
 p.add_argument("--data", default="data/h1")
 p.add_argument("--cache", type=Path, default=Path("runs/study"))
-p.add_argument("--frame", choices=("camera", "ray"), default=None,
+p.add_argument("--frame", choices=LABEL_FRAMES, default=None,
                help="the frame the network's joints are in (default: the one it was trained in); "
                     "the views are related and scored in the cameras either way, as adapt does")
 a = p.parse_args()

@@ -24,6 +24,7 @@ from adapter.checkpoint import load_checkpoint, trained_frame
 from adapter.data.datasets import camera_pairs
 from adapter.evaluate import common_frames, true_rotation
 from adapter.study import cached_predictions
+from handpose.crop import LABEL_FRAMES
 from handpose.geometry import wrist_align
 from handpose.metrics import align_prediction
 
@@ -54,7 +55,7 @@ def main() -> None:
     p.add_argument("--models", nargs="+", required=True, help="name=checkpoint (read in the frame it was trained in)")
     p.add_argument("--data", nargs="+", default=["data/h1"])
     p.add_argument("--cache", type=Path, default=Path("runs/study"))
-    p.add_argument("--frame", choices=("camera", "ray"), default=None,
+    p.add_argument("--frame", choices=LABEL_FRAMES, default=None,
                    help="read every model's joints in this frame (default: the frame each was trained in)")
     a = p.parse_args()
     result = json.loads(OUT.read_text()) if OUT.exists() else {}
@@ -63,18 +64,17 @@ def main() -> None:
         frame = a.frame or trained_frame(load_checkpoint(checkpoint)[1])
         for root in a.data:
             preds = cached_predictions(checkpoint, root, "adapt", a.cache, frame)
-            rows = []
+            rows, per_pair = [], []
             for c1, c2 in camera_pairs(root):
                 pa, pb = preds[c1], preds[c2]
                 ia, ib = common_frames(pa, pb)
                 e1, e2 = pair_errors(pa.pred[ia], pa.gt[ia], pb.pred[ib], pb.gt[ib], true_rotation(pa, pb))
                 c = correlation(e1, e2)
+                per_pair.append(c)
                 rows.append({"pair": f"{c1}-{c2}", "frames": len(ia), "cosine_median": float(np.median(c["cosine"])),
-                             "removed_mean": float(c["removed"].mean()), "_c": c})
-            cos = np.concatenate([r["_c"]["cosine"] for r in rows])
-            removed = np.concatenate([r["_c"]["removed"] for r in rows])
-            for r in rows:
-                del r["_c"]
+                             "removed_mean": float(c["removed"].mean())})
+            cos = np.concatenate([c["cosine"] for c in per_pair])
+            removed = np.concatenate([c["removed"] for c in per_pair])
             key = f"{name} {Path(root).name}"
             result[key] = {"checkpoint": checkpoint, "frame": frame, "data": root,
                            "cosine_median": float(np.median(cos)), "cosine_mean": float(cos.mean()),
