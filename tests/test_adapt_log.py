@@ -5,6 +5,8 @@ Everything is made here, in memory: a light DetNet initialised from seed 0 (not 
 its predictions are arbitrary but fixed), and 8 pairs of dot crops, each joint of a
 random hand a bright dot, the second view the same hand turned by a fixed rotation. Rerun
 this file as a script to record the fixture again (only on purpose: a new behaviour).
+Floats are compared to 10x the drift measured across instruction sets (below), not bit for
+bit: another CPU's kernels round differently, and training amplifies it step by step.
 """
 
 from __future__ import annotations
@@ -71,15 +73,16 @@ def tiny_config(tmp: Path, **kw):
     return AdaptConfig(**{**base, **kw})
 
 
-def run_tiny(tmp: Path) -> dict:
-    """The tiny adaptation's log.json, less what is not behaviour (and the out folder)."""
+def run_tiny(tmp: Path, **settings) -> dict:
+    """The tiny adaptation's log.json, less what is not behaviour (and the out folder);
+    `settings` override tiny_config's."""
     from adapter.adapt import adapt
 
     seed0_model(tmp / "seed0.pt")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one summation order, whatever the machine's core count
     try:
-        adapt(tiny_config(tmp), pairs=dot_pairs())
+        adapt(tiny_config(tmp, **settings), pairs=dot_pairs())
     finally:
         torch.set_num_threads(threads)
     log = json.loads((tmp / "run" / "log.json").read_text())
@@ -90,34 +93,60 @@ def run_tiny(tmp: Path) -> dict:
     return log
 
 
-def _assert_same(got, want, where: str = "log") -> None:
-    if isinstance(want, dict):
-        assert isinstance(got, dict), where
-        for k, v in want.items():  # settings added since stay out of the fixture's keys
-            assert k in got, f"{where}.{k} missing"
-            _assert_same(got[k], v, f"{where}.{k}")
-    elif isinstance(want, list):
-        assert isinstance(got, list) and len(got) == len(want), where
-        for i, (g, w) in enumerate(zip(got, want)):
-            _assert_same(g, w, f"{where}[{i}]")
-    elif isinstance(want, float):
-        # recorded on one CPU; another ISA may round a few ulps differently
-        assert got == pytest.approx(want, rel=1e-6, abs=1e-9), where
-    else:
-        assert got == want, where
+# Tolerance: FACTOR x the largest drift that `python -m bench.bench_isa_drift --record`
+# measured with torch's, MKL's, oneDNN's, numpy's and OpenCV's SIMD features taken away one by
+# one, per logged quantity and step (adapt_log_seed0.drift.json, beside the fixture). On an AMD
+# EPYC with AVX2 (2026-12-20) it grows with the steps, as training amplifies a rounding: step 0
+# (the first forward pass) 1e-7 of the loss, step 3 up to 7e-3 of the heatmap term, and 7e-2
+# of r_drift_deg (a thousandth of a degree, the difference of two near-equal rotations),
+# the largest under oneDNN held to AVX. Drift is relative to each quantity's scale
+# (tests/drift.py); anything not a float is exact. Where nothing drifted: FLOOR.
+FACTOR = 10
+FLOOR = 1e-6
+DRIFT = FIXTURE.with_name("adapt_log_seed0.drift.json")
+
+
+def tolerances() -> dict[str, float]:
+    """Per logged quantity (tests.drift.json_float_drifts's paths): FACTOR x measured drift."""
+    drift = json.loads(DRIFT.read_text())["drift"]
+    return {k: max(FACTOR * d, FLOOR) for k, d in drift.items()}
+
+
+def comparable_fixture(path: Path = FIXTURE) -> dict:
+    """The recorded log, its config in today's terms (recorded with the old `bf16: false`,
+    the fp32 path it stands for today)."""
+    from adapter.runtime import legacy_precision
+
+    want = json.loads(path.read_text())
+    want["config"] = legacy_precision(want["config"])
+    return want
+
+
+def out_of_tolerance(got: dict, want: dict) -> dict[str, float]:
+    """The logged quantities (path: drift) that moved more than their tolerance; settings
+    added since the recording stay out of the comparison."""
+    from tests.drift import json_float_drifts
+
+    tol = tolerances()
+    return {k: d for k, d in json_float_drifts(got, want).items() if not d <= tol.get(k, FLOOR)}
 
 
 @pytest.mark.slow
 def test_the_adaptation_log_for_a_fixed_seed_is_the_recorded_one(tmp_path):
-    from adapter.runtime import legacy_precision
-
-    want = json.loads(FIXTURE.read_text())
-    # recorded with the old `bf16: false`, the fp32 path it stands for today
-    want["config"] = legacy_precision(want["config"])
+    want = comparable_fixture()
     assert want["config"]["precision"] == "fp32"
-    got = run_tiny(tmp_path)
     assert len(want["steps"]) == 4 and want["finished"]
-    _assert_same(got, want)
+    assert not (bad := out_of_tolerance(run_tiny(tmp_path), want)), bad
+
+
+@pytest.mark.slow
+def test_a_one_line_change_to_a_loss_weight_fails_the_comparison(tmp_path):
+    """The tolerance still sees a real change: the location term's weight 10 -> 10.1 (one
+    line of adapter.loss.WEIGHTS) moves the first steps' losses by 1 %, 10-10,000x their
+    tolerance (later steps drift too much across CPUs to tell 1 % apart)."""
+    got = run_tiny(tmp_path, loss_location=10.1)
+    bad = out_of_tolerance(got, comparable_fixture())
+    assert {".steps[0].loss", ".steps[1].loss", ".history[0].loss"} <= set(bad), bad
 
 
 if __name__ == "__main__":  # record the fixture: PYTHONPATH=. python tests/test_adapt_log.py
