@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from service.adaptation import Adaptations, JobSettings
-from service.api import adaptations, bundles, health, layout, pose, viewer
+from service.api import adaptations, bundles, docs, health, layout, pose, viewer
 from service.batching import MicroBatcher
 from service.config import Settings
 from service.engine import EngineOptions
@@ -54,7 +54,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await batcher.stop()
             await run_in_threadpool(jobs.stop)
 
+    # FastAPI's own docs routes load Swagger UI from a CDN: service/api/docs.py serves them instead.
     app = FastAPI(title="S2DHand hand-pose service", version="1", lifespan=lifespan,
+                  docs_url=None, redoc_url=None, openapi_url=None,
                   description="Two images of one moment in, the hand's 21 joints out (per view and fused, "
                               "wrist-aligned, mm). Bundles listed, swapped and rolled back without dropping a request.")
     app.state.settings, app.state.metrics, app.state.registry = settings, metrics, registry
@@ -69,6 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(adaptations.router)
     app.include_router(layout.router)
     app.include_router(viewer.router)
+    app.include_router(docs.router)
 
     def limit_for(method: str, path: str) -> int:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":

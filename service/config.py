@@ -26,7 +26,7 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535, description="port uvicorn binds (0: any free one)")
     data_dir: Path = Field(Path("data/service"), description="bundle store and pointer files; a fresh one starts with the shipped bundle")
     shipped_bundles_dir: Path = Field(SHIPPED_BUNDLES_DIR, description="where a fresh data dir's bundles come from")
-    admin_token: SecretStr | None = Field(None, description="bearer token of every change route; unset: those routes answer 403 admin_disabled")
+    admin_token: SecretStr | None = Field(None, description="bearer token of every change route and of the jobs' routes; unset: those routes answer 403 admin_disabled")
     log_level: str = "info"
 
     # Micro-batching (service/batching.py).

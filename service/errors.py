@@ -12,6 +12,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from handpose.bundle import BundleError
 from service.engine import ImageError
@@ -57,6 +58,20 @@ def _field_of(loc: tuple | list) -> str | None:
     return ".".join(parts) or None
 
 
+# The methods a 405's Allow header may name (OPTIONS and TRACE are answered by no route).
+PROBED_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(request: Request) -> str:
+    """Every method some route of the app answers at this path, for a 405's Allow header.
+    Starlette's own 405 names only the first route whose path matched, so a path served by
+    two routes (GET and DELETE /v1/bundles/{id}) advertised half its methods. Probed through
+    each route's public `matches`, since included routers nest their routes."""
+    routes = request.app.router.routes
+    return ", ".join(m for m in PROBED_METHODS
+                     if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes))
+
+
 def install_handlers(app: FastAPI) -> None:
     """Map every exception a request can raise to the one error body."""
 
@@ -88,9 +103,12 @@ def install_handlers(app: FastAPI) -> None:
         return error_response(422, code, message, field)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = HTTP_CODES.get(exc.status_code, "error")
-        return error_response(exc.status_code, code, str(exc.detail), None, getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            headers["Allow"] = allowed_methods(request)
+        return error_response(exc.status_code, code, str(exc.detail), None, headers or None)
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception) -> JSONResponse:

@@ -8,7 +8,7 @@ from typing import Callable
 from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import error_body
+from service.errors import error_response
 from service.metrics import Metrics
 
 
@@ -31,7 +31,11 @@ class BodyLimit:
             except ValueError:
                 too_big = False
             if too_big:
-                return await _send_json(send, 413, error_body("payload_too_large", f"request body over the {limit} byte limit"))
+                # The one error body, rendered as every other error is; the connection is
+                # closed since the unread body is still on it.
+                response = error_response(413, "payload_too_large", f"request body over the {limit} byte limit",
+                                          headers={"Connection": "close"})
+                return await response(scope, receive, send)
         seen = 0
 
         async def limited() -> Message:
@@ -45,16 +49,6 @@ class BodyLimit:
             return message
 
         await self.app(scope, limited, send)
-
-
-async def _send_json(send: Send, status: int, payload: dict) -> None:
-    import json
-
-    body = json.dumps(payload).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close")]})
-    await send({"type": "http.response.body", "body": body})
 
 
 class RequestMetrics:

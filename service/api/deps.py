@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import hmac
 
-from fastapi import Request
+from fastapi import Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.config import Settings
 from service.errors import ServiceError
@@ -25,19 +26,25 @@ def pose_service(request: Request) -> PoseService:
     return request.app.state.pose
 
 
-def require_admin(request: Request) -> None:
-    """Every change needs `Authorization: Bearer <S2DHAND_ADMIN_TOKEN>`; with no token set the
-    change routes are closed (403 admin_disabled), never open."""
+# Declared as a security scheme, so the OpenAPI schema says which operations need the token;
+# auto_error off: a missing or wrong token gets the one error body from require_admin.
+ADMIN_BEARER = HTTPBearer(scheme_name="admin", auto_error=False,
+                          description="S2DHAND_ADMIN_TOKEN: every change, and every route of the adaptation jobs")
+
+
+def require_admin(request: Request, credentials: HTTPAuthorizationCredentials | None = Security(ADMIN_BEARER)) -> None:
+    """Every change, and every read of the jobs (their records and worker logs name files and
+    data sets), needs `Authorization: Bearer <S2DHAND_ADMIN_TOKEN>`; with no token set those
+    routes are closed (403 admin_disabled), never open."""
     token = request.app.state.settings.admin_token
     if token is None or not token.get_secret_value():
-        raise ServiceError(403, "admin_disabled", "change routes are disabled: the service has no S2DHAND_ADMIN_TOKEN")
-    header = request.headers.get("authorization", "")
-    scheme, _, given = header.partition(" ")
-    if scheme.lower() != "bearer" or not given.strip():
+        raise ServiceError(403, "admin_disabled", "admin routes are disabled: the service has no S2DHAND_ADMIN_TOKEN")
+    given = credentials.credentials.strip() if credentials is not None else ""
+    if not given:
         raise ServiceError(401, "unauthorized", "this route needs 'Authorization: Bearer <admin token>'",
                            headers={"WWW-Authenticate": "Bearer"})
     # Constant time: the comparison must not tell an attacker how much of the token matched.
-    if not hmac.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
+    if not hmac.compare_digest(given.encode(), token.get_secret_value().encode()):
         raise ServiceError(403, "forbidden", "wrong admin token")
 
 

@@ -171,7 +171,7 @@ async function refreshJobs() {
   const tbody = $("jobs"), token = $("token").value.trim();
   const row = (cells) => `<tr>${cells.map((c) => `<td>${c}</td>`).join("")}</tr>`;
   const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
-  if (!token) { tbody.innerHTML = row(['<span class="muted">enter the admin token to see the jobs</span>', "", "", "", ""]); return; }
+  if (!token) { tbody.innerHTML = row(['<span class="muted">enter the admin token to see the jobs (reading jobs needs it: their records and logs name files)</span>', "", "", "", ""]); return; }
   const r = await fetch("/v1/adaptations?limit=20", { headers: { Authorization: `Bearer ${token}` } }).catch(() => null);
   if (!r || !r.ok) {
     const e = r ? ((await r.json().catch(() => ({}))).error || {}) : { message: "service not reachable" };
