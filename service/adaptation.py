@@ -225,6 +225,10 @@ def _write_json(path: Path, data: Any) -> None:
 
 # --------------------------------------------------------------------------- layout
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def parse_layout(body: dict) -> dict:
     """PUT /v1/layout's body checked: {"name": str, "intrinsics": null | {"K1": 3x3, "K2": 3x3,
     "image_size1": [w, h], "image_size2": [w, h]}}."""
@@ -237,10 +241,11 @@ def parse_layout(body: dict) -> dict:
             raise IntakeError(422, "invalid_intrinsics", "intrinsics: an object {K1, K2, image_size1, image_size2}", "intrinsics")
         out = {}
         for k in ("K1", "K2"):
-            try:
-                m = np.asarray(intr[k], dtype=np.float64)
-            except (KeyError, TypeError, ValueError):
-                raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 list of numbers", f"intrinsics.{k}") from None
+            rows = intr.get(k)
+            # JSON numbers only: numpy would take true or "1" as 1.0, which the schema refuses.
+            if not (isinstance(rows, list) and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in rows)):
+                raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 list of numbers", f"intrinsics.{k}")
+            m = np.asarray(rows, dtype=np.float64) if len({len(r) for r in rows}) == 1 else np.zeros((0,))
             if m.shape != (3, 3) or not np.isfinite(m).all() or m[0, 0] <= 0 or m[1, 1] <= 0:
                 raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 pinhole matrix, positive focal lengths",
                                   f"intrinsics.{k}")
@@ -248,7 +253,8 @@ def parse_layout(body: dict) -> dict:
         for k in ("image_size1", "image_size2"):
             v = intr.get(k)
             if v is not None:
-                if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and x > 0 for x in v)):
+                if not (isinstance(v, list) and len(v) == 2
+                        and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v)):
                     raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: [width, height] px", f"intrinsics.{k}")
                 out[k] = v
         intr = out

@@ -72,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(layout.router)
     app.include_router(viewer.router)
     app.include_router(docs.router)
+    docs.state_limits(app, settings.max_batch_pairs)
 
     def limit_for(method: str, path: str) -> int:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":

@@ -7,6 +7,7 @@ install_handlers maps each to its status in one place, so routes never build err
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -62,14 +63,34 @@ def _field_of(loc: tuple | list) -> str | None:
 PROBED_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
+def _schema_methods(request: Request) -> list[str] | None:
+    """The methods the OpenAPI schema gives this path, matched as OpenAPI matches: a concrete
+    path before a template (POST /v1/bundles/rollback is not /v1/bundles/{bundle_id}); None
+    for a path the schema does not hold (the viewer, the docs)."""
+    paths = request.app.openapi().get("paths", {})
+    path = request.url.path
+    item = paths.get(path)
+    if item is None:
+        for template, candidate in paths.items():
+            if "{" in template and re.fullmatch(re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(template)), path):
+                item = candidate
+                break
+    if item is None:
+        return None
+    return [m for m in PROBED_METHODS if m.lower() in item]
+
+
 def allowed_methods(request: Request) -> str:
-    """Every method some route of the app answers at this path, for a 405's Allow header.
-    Starlette's own 405 names only the first route whose path matched, so a path served by
-    two routes (GET and DELETE /v1/bundles/{id}) advertised half its methods. Probed through
-    each route's public `matches`, since included routers nest their routes."""
-    routes = request.app.router.routes
-    return ", ".join(m for m in PROBED_METHODS
-                     if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes))
+    """Every method the app answers at this path, for a 405's Allow header. Starlette's own 405
+    names only the first route whose path matched, so a path served by two routes (GET and
+    DELETE /v1/bundles/{id}) advertised half its methods. Paths outside the schema are probed
+    through each route's public `matches`, since included routers nest their routes."""
+    methods = _schema_methods(request)
+    if methods is None:
+        routes = request.app.router.routes
+        methods = [m for m in PROBED_METHODS
+                   if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)]
+    return ", ".join(methods)
 
 
 def install_handlers(app: FastAPI) -> None:

@@ -3,15 +3,23 @@ view named, wrist-aligned (wrist at the origin); 2D joints in that view's image 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 Vec3 = list[float]
 Hand = Literal["right", "left"]
 BoxSource = Literal["request", "stream", "full_image"]
-# A box in request JSON: [x0, y0, x1, y1] px in that view's image.
-BoxList = list[float]
+# A box in request JSON: [x0, y0, x1, y1] px in that view's image. That x1 > x0, y1 > y0 and
+# that it overlaps its image no JSON Schema can say: the service answers 422 box_invalid /
+# box_outside_image, and the contract test's generators draw boxes inside their images.
+BoxList = Annotated[list[float], Field(min_length=4, max_length=4)]
+# The schema's format name of a base64 image: that the bytes decode as a PNG or JPEG is beyond
+# JSON Schema too (400 image_undecodable); tests/schemathesis_hooks.py generates such values.
+IMAGE_BASE64 = {"format": "image-base64"}
+# Wrist -> middle MCP: no human hand's is under 10 mm (a newborn's is about 25), so a smaller
+# number is a unit mistake, refused rather than answered with joints a million times too small.
+HAND_SCALE_MM = {"ge": 10.0, "le": 1000.0}
 
 
 class ErrorDetail(BaseModel):
@@ -62,16 +70,16 @@ class PosePairJSON(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    view1: str = Field(description="base64 PNG or JPEG")
-    view2: str = Field(description="base64 PNG or JPEG")
-    box1: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 1; none: the whole image")
-    box2: BoxList | None = None
+    view1: str = Field(min_length=1, description="base64 PNG or JPEG", json_schema_extra=IMAGE_BASE64)
+    view2: str = Field(min_length=1, description="base64 PNG or JPEG", json_schema_extra=IMAGE_BASE64)
+    box1: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 1 (x1 > x0, y1 > y0, overlapping the image); none: the whole image")
+    box2: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 2")
     hand: Hand = "right"
-    hand_scale_mm: float | None = Field(None, gt=0, le=1000, description="wrist -> middle MCP in mm; none: the bundle's reference")
+    hand_scale_mm: float | None = Field(None, **HAND_SCALE_MM, description="wrist -> middle MCP in mm; none: the bundle's reference")
 
 
 class PoseJSONRequest(PosePairJSON):
-    stream: str | None = Field(None, max_length=128, description="stream id: boxes from this stream's last answer")
+    stream: str | None = Field(None, min_length=1, max_length=128, description="stream id: boxes from this stream's last answer")
 
 
 class PoseBatchRequest(BaseModel):
@@ -121,3 +129,68 @@ class Ready(BaseModel):
     status: str
     bundle_id: str
     layout: str
+
+
+# ----- request bodies of the routes that read the body themselves ---------------------------
+# (/v1/adaptations takes multipart or JSON, /v1/layout any JSON object, /v1/bundles the archive
+# itself), written out so the schema carries every rule the intake enforces (service/adaptation.py,
+# service/jobs.py): names, enums, ranges, shapes. What no JSON Schema can say (an archive that
+# unpacks into pairs, a bundle that verifies) is named by its media type.
+
+# A layout's or a data set's name (service/adaptation.py's _NAME): the first character is no
+# '.', so no name is '.', '..' or hidden.
+NAME = {"type": "string", "pattern": "^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"}
+_INT = lambda lo: {"type": "integer", "minimum": lo}  # noqa: E731
+_FRACTION = {"type": "number", "minimum": 0, "maximum": 1}
+# The adapt options a job takes, one per entry of service.jobs.SETTINGS (a test keeps the two
+# the same key for key).
+JOB_SETTINGS = {
+    "type": "object", "additionalProperties": False,
+    "description": "adapt options by name (python -m adapter adapt --help); absent: the defaults",
+    "properties": {
+        "epochs": _INT(1), "limit": _INT(0), "batch_size": _INT(1), "n_init": _INT(1),
+        "lr": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "alpha": _FRACTION,
+        "beta": {"anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"const": "inf"}]},
+        "use_abm": {"type": "boolean"}, "use_rgr": {"type": "boolean"}, "rgr_iters": _INT(1),
+        "scale": {"enum": ["rms", "lsq", "bone"]}, "weight_3d": {"enum": ["teacher", "peak", "label"]},
+        "precision": {"enum": ["fp32", "bf16", "auto"]}, "bf16": {"type": "boolean"},
+        "seed": _INT(0), "save_every": _INT(0), "teacher_momentum": _FRACTION, "rotation_momentum": _FRACTION,
+    },
+}
+# The pairs archive's media types: a .tar (any compression: a .tar.gz is taken too) or a .zip.
+PAIRS_ARCHIVE_TYPES = "application/x-tar, application/zip"
+ADAPTATION_BODY = {"required": True, "content": {
+    "multipart/form-data": {
+        "schema": {"type": "object", "required": ["layout", "pairs"], "properties": {
+            "layout": {**NAME, "description": "the new layout's name"},
+            "pairs": {"type": "string", "format": "binary",
+                      "description": "a .tar or .zip of view1/ and view2/ images with matching names"},
+            "settings": JOB_SETTINGS,
+            "activate": {"type": "boolean", "default": True, "description": "activate the bundle if it passes the check"}}},
+        "encoding": {"pairs": {"contentType": PAIRS_ARCHIVE_TYPES}, "settings": {"contentType": "application/json"}}},
+    "application/json": {"schema": {"oneOf": [
+        {"type": "object", "required": ["layout", "source"], "properties": {
+            "layout": NAME, "source": {"const": "recent", "description": "the request pairs the service kept"},
+            "settings": JOB_SETTINGS, "activate": {"type": "boolean", "default": True}}},
+        {"type": "object", "required": ["layout", "source", "name"], "properties": {
+            "layout": NAME, "source": {"const": "dataset", "description": "a folder under the data folder's datasets/"},
+            "name": NAME, "settings": JOB_SETTINGS, "activate": {"type": "boolean", "default": True}}}]}}}}
+
+_FOCAL = {"type": "number", "exclusiveMinimum": 0}
+_ROW = lambda *cells: {"type": "array", "prefixItems": list(cells), "items": False, "minItems": 3}  # noqa: E731
+_K = {"type": "array", "minItems": 3, "items": False, "description": "3x3 pinhole matrix, px, positive focal lengths",
+      "prefixItems": [_ROW(_FOCAL, {"type": "number"}, {"type": "number"}), _ROW({"type": "number"}, _FOCAL, {"type": "number"}),
+                      _ROW({"type": "number"}, {"type": "number"}, {"type": "number"})]}
+_SIZE = {"anyOf": [{"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2,
+                    "description": "[width, height] px"}, {"type": "null"}]}
+LAYOUT_BODY = {"required": True, "content": {"application/json": {"schema": {
+    "type": "object", "required": ["name"], "properties": {
+        "name": NAME,
+        "intrinsics": {"anyOf": [{"type": "null"}, {"type": "object", "required": ["K1", "K2"], "properties": {
+            "K1": _K, "K2": _K, "image_size1": _SIZE, "image_size2": _SIZE}}]}}}}}}
+
+# A bundle upload: the .tar.gz of its folder, verified before it is stored.
+BUNDLE_ARCHIVE_BODY = {"required": True, "content": {
+    "application/gzip": {"schema": {"type": "string", "format": "binary",
+                                    "description": "the .tar.gz of a bundle folder (python -m adapter export)"}}}}

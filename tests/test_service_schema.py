@@ -1,6 +1,11 @@
-"""schemathesis over the service's OpenAPI schema (bounded examples, admin token given so the
-change routes are exercised too): no 5xx, no answer outside its documented status, content
-type and schema. A server of its own, so what it uploads or deletes touches no other test."""
+"""schemathesis over the service's OpenAPI schema with every check (`-c all`, 40 examples per
+operation, the admin token given so the admin routes are exercised too): no 5xx, no answer
+outside its documented status, content type and schema, every request the schema calls valid
+accepted and every invalid one refused, a 405's Allow naming all the path's methods. A server of
+its own, so what it uploads or deletes touches no other test; jobs are queued for a worker that
+never comes (runner=queue), since the contract is the intake, not a torch run per example. The
+generators for the schema's custom formats and media types: tests/schemathesis_hooks.py,
+loaded by the repository's schemathesis.toml, as a run by hand from the root loads them."""
 
 import shutil
 import subprocess
@@ -9,24 +14,29 @@ from pathlib import Path
 
 import pytest
 
-from service_harness import ADMIN_TOKEN, start_server
+from service_harness import ADMIN_TOKEN, ROOT, start_server
 
-CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
+HOOKS = Path(__file__).resolve().parent / "schemathesis_hooks.py"
 
 
 @pytest.mark.slow
-def test_schemathesis_finds_no_5xx(tmp_path):
+def test_schemathesis_every_check_passes(tmp_path):
     st = shutil.which("st", path=str(Path(sys.executable).parent)) or shutil.which("st")
     if st is None:
         pytest.fail("schemathesis is not installed (pip install -e '.[dev]')")
-    server = start_server(tmp_path / "data")
+    # The repository's schemathesis.toml, its hooks named by an absolute path: st runs in tmp_path
+    # (its caches land there) and reads the schemathesis.toml it finds there.
+    config = (ROOT / "schemathesis.toml").read_text()
+    assert f'hooks = "tests/{HOOKS.name}"' in config
+    (tmp_path / "schemathesis.toml").write_text(config.replace(f'"tests/{HOOKS.name}"', f'"{HOOKS}"'))
+    # Batches of at most 4 pairs: the contract is the same, each batch call a quarter of the work.
+    server = start_server(tmp_path / "data", runner="queue", max_batch_pairs=4, max_batch=4)
     try:
-        out = subprocess.run([st, "run", f"{server.url}/openapi.json", "--checks", CHECKS, "--max-examples", "12",
-                              "--seed", "7", "--no-shrink", "--phases", "examples,coverage,fuzzing",
-                              "--request-timeout", "60", "-H", f"Authorization: Bearer {ADMIN_TOKEN}",
+        out = subprocess.run([st, "run", f"{server.url}/openapi.json", "--checks", "all", "--max-examples", "40",
+                              "--seed", "7", "--request-timeout", "60", "-H", f"Authorization: Bearer {ADMIN_TOKEN}",
                               "--report-dir", str(tmp_path / "report")],
-                             capture_output=True, text=True, timeout=900, cwd=tmp_path)  # its cache lands there
+                             capture_output=True, text=True, timeout=900, cwd=tmp_path)
     finally:
         server.stop()
-    assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
+    assert out.returncode == 0, out.stdout[-8000:] + out.stderr[-2000:]
     assert "Traceback" not in server.log_text(), server.log_text()[-4000:]

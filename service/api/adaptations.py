@@ -1,6 +1,7 @@
 """/v1/adaptations: start a re-adaptation job (an uploaded archive of pairs, the recently kept
 request pairs, or a data set under the data folder), follow it, cancel it. Admin token on
-every route. Thin: parse, call service.adaptation.Adaptations, map its refusals."""
+every route, reads included: a job's record names its data set and error, its log the
+device's files. Thin: parse, call service.adaptation.Adaptations, map its refusals."""
 
 from __future__ import annotations
 
@@ -19,10 +20,11 @@ from service import jobs as J
 from service.adaptation import Adaptations, IntakeError
 from service.api.deps import json_object, require_admin
 from service.errors import ServiceError
-from service.schemas import ErrorBody
+from service.schemas import ADAPTATION_BODY, ErrorBody
 
 router = APIRouter(prefix="/v1/adaptations", tags=["adaptations"], dependencies=[Depends(require_admin)])
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+LIST_ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 422)}
 
 
 def adaptations(request: Request) -> Adaptations:
@@ -54,7 +56,8 @@ def _bool(value: Any, field: str) -> bool:
              description="multipart: `layout` (text), `pairs` (a .tar or .zip holding view1/ and view2/), `settings` "
                          "(JSON text of adapt options, optional), `activate` (default true); or JSON: "
                          '{"layout": ..., "source": "recent" | "dataset", "name": ..., "settings": {...}}. '
-                         "Answers 202 with the job; one live job per layout.")
+                         "Answers 202 with the job; one live job per layout.",
+             openapi_extra={"requestBody": ADAPTATION_BODY})
 async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) -> JSONResponse:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media == "application/json":
@@ -96,7 +99,7 @@ async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) 
     return JSONResponse(job.to_dict(), status_code=202)
 
 
-@router.get("", summary="jobs, newest first")
+@router.get("", responses=LIST_ERRORS, summary="jobs, newest first")
 def list_jobs(limit: int = Query(50, ge=1, le=1000), layout: str | None = None,
               svc: Adaptations = Depends(adaptations)) -> dict:
     return {"jobs": [j.to_dict() for j in svc.store.list(limit=limit, layout=layout)]}

@@ -16,7 +16,7 @@ from service.api.deps import registry, require_admin, settings
 from service.config import Settings
 from service.errors import ServiceError
 from service.registry import Registry
-from service.schemas import ActiveBundle, BundleInfo, BundleList, ErrorBody
+from service.schemas import BUNDLE_ARCHIVE_BODY, ActiveBundle, BundleInfo, BundleList, ErrorBody
 
 router = APIRouter(prefix="/v1/bundles", tags=["bundles"])
 READ_ERRORS = {404: {"model": ErrorBody}, 422: {"model": ErrorBody}}
@@ -42,9 +42,8 @@ def list_bundles(reg: Registry = Depends(registry)) -> BundleList:
 
 @router.post("", response_model=BundleInfo, status_code=201, responses=CHANGE_ERRORS, dependencies=[Depends(require_admin)],
              summary="upload a bundle (.tar.gz of its folder, the request body); verified before it is stored",
-             description="The body is the archive itself, sent as application/octet-stream or application/gzip.",
-             openapi_extra={"requestBody": {"required": True, "content": {
-                 "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+             description="The body is the archive itself, sent as application/gzip (application/octet-stream is taken too).",
+             openapi_extra={"requestBody": BUNDLE_ARCHIVE_BODY})
 async def upload_bundle(request: Request, activate: bool = Query(False, description="activate it once stored"),
                         reg: Registry = Depends(registry), cfg: Settings = Depends(settings)) -> BundleInfo:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, Request
 from service.adaptation import Adaptations, IntakeError
 from service.api.deps import json_object, require_admin
 from service.errors import ServiceError
-from service.schemas import ErrorBody
+from service.schemas import LAYOUT_BODY, ErrorBody
 
 router = APIRouter(prefix="/v1/layout", tags=["layout"])
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 415, 422)}
@@ -22,7 +22,7 @@ def get_layout(svc: Adaptations = Depends(adaptations)) -> dict:
     return {**svc.layout(), "alarm": svc.alarm_status()}
 
 
-@router.put("", responses=ERRORS, dependencies=[Depends(require_admin)],
+@router.put("", responses=ERRORS, dependencies=[Depends(require_admin)], openapi_extra={"requestBody": LAYOUT_BODY},
             summary="register the active layout's name and, where known, its intrinsics",
             description='{"name": "rig2", "intrinsics": {"K1": 3x3, "K2": 3x3, "image_size1": [w, h], '
                         '"image_size2": [w, h]} | null}; the alarm starts over.')

@@ -5,16 +5,31 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Form, UploadFile
+from pydantic import WithJsonSchema
 
 from service.api.deps import pose_service, require_json, require_multipart, settings
 from service.config import Settings
 from service.errors import ServiceError
 from service.pose import PoseRequest, PoseService, decode_base64, parse_box
-from service.schemas import ErrorBody, Hand, PoseBatchRequest, PoseBatchResponse, PoseJSONRequest, PoseResponse
+from service.schemas import (HAND_SCALE_MM, ErrorBody, Hand, PoseBatchRequest, PoseBatchResponse, PoseJSONRequest,
+                             PoseResponse)
 
 router = APIRouter(prefix="/v1", tags=["pose"])
 ERRORS = {status: {"model": ErrorBody} for status in (400, 413, 415, 422, 503)}
 IMAGE_TYPES = {"image/png", "image/jpeg", "image/jpg", "application/octet-stream", ""}
+# A form field is text or absent, never null: the schema says so (FastAPI would write
+# anyOf [string, null], and a generator sends the text 'null'). A box's order and its overlap
+# with the image are beyond JSON Schema (format "box": tests/schemathesis_hooks.py draws them).
+BOX_FIELD = WithJsonSchema({"type": "string", "format": "box",
+                            "description": "hand box: 'x0,y0,x1,y1' px (or a JSON list), x1 > x0, y1 > y0, overlapping the image; empty: none"})
+SCALE_FIELD = WithJsonSchema({"type": "number", "minimum": HAND_SCALE_MM["ge"], "maximum": HAND_SCALE_MM["le"],
+                              "description": "wrist -> middle MCP in mm; none: the bundle's reference"})
+STREAM_FIELD = WithJsonSchema({"type": "string", "minLength": 1, "maxLength": 128,
+                               "description": "stream id: a request without boxes takes them from this stream's last answer"})
+# The parts' media types, so a generator knows to send an image (the route also takes
+# application/octet-stream, as the Python client sends).
+IMAGE_PARTS = {"requestBody": {"content": {"multipart/form-data": {"encoding": {
+    "view1": {"contentType": "image/png, image/jpeg"}, "view2": {"contentType": "image/png, image/jpeg"}}}}}}
 
 
 async def _read_upload(upload: UploadFile, field: str, limit: int) -> bytes:
@@ -27,15 +42,15 @@ async def _read_upload(upload: UploadFile, field: str, limit: int) -> bytes:
 
 
 @router.post("/pose", response_model=PoseResponse, responses=ERRORS, dependencies=[Depends(require_multipart)],
-             summary="3D hand pose of one pair of images (multipart upload)")
+             summary="3D hand pose of one pair of images (multipart upload)", openapi_extra=IMAGE_PARTS)
 async def pose(
     view1: Annotated[UploadFile, File(description="view 1's image, PNG or JPEG")],
     view2: Annotated[UploadFile, File(description="view 2's image, PNG or JPEG")],
-    box1: Annotated[str | None, Form(description="hand box in view 1: 'x0,y0,x1,y1' px or a JSON list; none: the whole image (or the stream's)")] = None,
-    box2: Annotated[str | None, Form(description="hand box in view 2")] = None,
+    box1: Annotated[str | None, Form(description="hand box in view 1: 'x0,y0,x1,y1' px or a JSON list; none: the whole image (or the stream's)"), BOX_FIELD] = None,
+    box2: Annotated[str | None, Form(description="hand box in view 2"), BOX_FIELD] = None,
     hand: Annotated[Hand, Form()] = "right",
-    hand_scale_mm: Annotated[float | None, Form(gt=0, le=1000, description="wrist -> middle MCP in mm; none: the bundle's reference")] = None,
-    stream: Annotated[str | None, Form(min_length=1, max_length=128, description="stream id: a request without boxes takes them from this stream's last answer")] = None,
+    hand_scale_mm: Annotated[float | None, Form(**HAND_SCALE_MM), SCALE_FIELD] = None,
+    stream: Annotated[str | None, Form(min_length=1, max_length=128), STREAM_FIELD] = None,
     svc: PoseService = Depends(pose_service),
     cfg: Settings = Depends(settings),
 ) -> PoseResponse:
