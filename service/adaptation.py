@@ -225,6 +225,10 @@ def _write_json(path: Path, data: Any) -> None:
 
 # --------------------------------------------------------------------------- layout
 
+# Focal lengths a camera has, px (and the bound of the matrix's other numbers).
+K_FOCAL_PX = (1.0, 1e6)
+
+
 def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
@@ -246,9 +250,14 @@ def parse_layout(body: dict) -> dict:
             if not (isinstance(rows, list) and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in rows)):
                 raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 list of numbers", f"intrinsics.{k}")
             m = np.asarray(rows, dtype=np.float64) if len({len(r) for r in rows}) == 1 else np.zeros((0,))
-            if m.shape != (3, 3) or not np.isfinite(m).all() or m[0, 0] <= 0 or m[1, 1] <= 0:
-                raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 pinhole matrix, positive focal lengths",
-                                  f"intrinsics.{k}")
+            # A pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], its numbers in a camera's
+            # range: the layout alarm's epipolar check inverts it (det fx * fy) and stays finite.
+            if (m.shape != (3, 3) or not np.isfinite(m).all() or m[1, 0] != 0 or not (m[2] == (0, 0, 1)).all()
+                    or not (K_FOCAL_PX[0] <= m[0, 0] <= K_FOCAL_PX[1] and K_FOCAL_PX[0] <= m[1, 1] <= K_FOCAL_PX[1])
+                    or np.abs(m[:2]).max() > K_FOCAL_PX[1]):
+                raise IntakeError(422, "invalid_intrinsics", f"intrinsics.{k}: a 3x3 pinhole matrix [[fx, s, cx], "
+                                  f"[0, fy, cy], [0, 0, 1]] px, focal lengths {K_FOCAL_PX[0]:g} to {K_FOCAL_PX[1]:g}, "
+                                  f"|s|, |cx|, |cy| at most {K_FOCAL_PX[1]:g}", f"intrinsics.{k}")
             out[k] = m.tolist()
         for k in ("image_size1", "image_size2"):
             v = intr.get(k)

@@ -177,11 +177,14 @@ ADAPTATION_BODY = {"required": True, "content": {
             "layout": NAME, "source": {"const": "dataset", "description": "a folder under the data folder's datasets/"},
             "name": NAME, "settings": JOB_SETTINGS, "activate": {"type": "boolean", "default": True}}}]}}}}
 
-_FOCAL = {"type": "number", "exclusiveMinimum": 0}
+# A camera's numbers, px (service/adaptation.py's K_FOCAL_PX): focal lengths 1 to 1e6, the rest within 1e6.
+_FOCAL = {"type": "number", "minimum": 1, "maximum": 1e6}
+_PX = {"type": "number", "minimum": -1e6, "maximum": 1e6}
 _ROW = lambda *cells: {"type": "array", "prefixItems": list(cells), "items": False, "minItems": 3}  # noqa: E731
-_K = {"type": "array", "minItems": 3, "items": False, "description": "3x3 pinhole matrix, px, positive focal lengths",
-      "prefixItems": [_ROW(_FOCAL, {"type": "number"}, {"type": "number"}), _ROW({"type": "number"}, _FOCAL, {"type": "number"}),
-                      _ROW({"type": "number"}, {"type": "number"}, {"type": "number"})]}
+_K = {"type": "array", "minItems": 3, "items": False,
+      "description": "3x3 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] px",
+      "prefixItems": [_ROW(_FOCAL, _PX, _PX), _ROW({"const": 0}, _FOCAL, _PX),
+                      _ROW({"const": 0}, {"const": 0}, {"const": 1})]}
 _SIZE = {"anyOf": [{"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2,
                     "description": "[width, height] px"}, {"type": "null"}]}
 LAYOUT_BODY = {"required": True, "content": {"application/json": {"schema": {

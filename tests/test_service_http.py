@@ -128,3 +128,25 @@ def test_the_metrics_name_the_docs_and_the_schema(client):
     for route in ("/docs", "/openapi.json", "/static/docs/{name}"):
         assert f's2dhand_requests_total{{method="GET",route="{route}",status="200"}}' in text, route
     assert not re.search(r'route="unmatched",status="200"', text)
+
+
+# ----- what the schema states, the service enforces ----------------------------------------
+
+@pytest.mark.parametrize("k", [
+    [[500, 0, 320], [0, 500, 240], [0, 0, 0]],      # singular: the alarm's epipolar check inverts K
+    [[500, 0, 320], [1, 500, 240], [0, 0, 1]],      # not a pinhole matrix
+    [[500, 0, 320], [0, 500, 240], [0, 0, True]],   # a JSON boolean is no number
+    [[500, 0, 320], [0, 500, 240], [0, 0, "1"]],
+    [[5e-324, 0, 320], [0, 500, 240], [0, 0, 1]],  # no camera's focal length: the check's numbers overflow
+    [[500, 0, 1e300], [0, 500, 240], [0, 0, 1]],
+])
+def test_layout_intrinsics_are_pinhole_matrices_of_numbers(client, service_server, k):
+    good = [[500, 0, 320], [0, 500, 240], [0, 0, 1]]
+    body = {"name": "rig-http", "intrinsics": {"K1": good, "K2": k}}
+    _error(client.put("/v1/layout", json=body, headers=service_server.admin()), 422, "invalid_intrinsics")
+
+
+@pytest.mark.parametrize("scale", ["5e-324", "9.99"])
+def test_a_hand_scale_under_10_mm_is_refused(client, scale):
+    files, data = stb_request()
+    _error(client.post("/v1/pose", files=files, data={**data, "hand_scale_mm": scale}), 422, "invalid_request")

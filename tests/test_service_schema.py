@@ -39,4 +39,5 @@ def test_schemathesis_every_check_passes(tmp_path):
     finally:
         server.stop()
     assert out.returncode == 0, out.stdout[-8000:] + out.stderr[-2000:]
+    print(out.stdout[-2500:])  # the phases' times and counts, for `pytest -rP`
     assert "Traceback" not in server.log_text(), server.log_text()[-4000:]
