@@ -150,3 +150,33 @@ def test_layout_intrinsics_are_pinhole_matrices_of_numbers(client, service_serve
 def test_a_hand_scale_under_10_mm_is_refused(client, scale):
     files, data = stb_request()
     _error(client.post("/v1/pose", files=files, data={**data, "hand_scale_mm": scale}), 422, "invalid_request")
+
+
+def test_the_jobs_settings_schema_is_the_intake_key_for_key():
+    from service.jobs import SETTINGS, SettingsError, validate_settings
+    from service.schemas import JOB_SETTINGS
+
+    props = JOB_SETTINGS["properties"]
+    assert set(props) == set(SETTINGS) and JOB_SETTINGS["additionalProperties"] is False
+    for key, rule in props.items():
+        rules = rule.get("anyOf", [rule])
+        for r in rules:  # every bound the schema states, the intake takes; one step past it, refuses
+            if "enum" in r or "const" in r:
+                for value in r.get("enum", [r.get("const")]):
+                    validate_settings({key: value})
+            elif r.get("type") == "boolean":
+                validate_settings({key: True})
+                with pytest.raises(SettingsError):
+                    validate_settings({key: 1})
+            else:
+                if "minimum" in r:
+                    validate_settings({key: r["minimum"]})
+                    with pytest.raises(SettingsError):
+                        validate_settings({key: r["minimum"] - (1 if r["type"] == "integer" else 1e-9)})
+                if "exclusiveMinimum" in r:
+                    with pytest.raises(SettingsError):
+                        validate_settings({key: r["exclusiveMinimum"]})
+                if "maximum" in r:
+                    validate_settings({key: r["maximum"]})
+                    with pytest.raises(SettingsError):
+                        validate_settings({key: r["maximum"] + 1e-9})
