@@ -35,10 +35,11 @@ bench: $(STAMP)
 bench-all: $(STAMP)
 	$(PY) -m bench all
 
-# The shipped bundle: the default light DetNet (distilled on real crops) on the STB pair (rectified, R = identity).
+# The shipped bundle: the default light DetNet (distilled on real crops) on the STB pair (rectified, R = identity);
+# its hand-presence rule measured on every frame of the real capture where ../shared has it (docs/bundles.md).
 bundle: $(STAMP)
 	$(PY) -m adapter export --checkpoint models/pretrained/detnet_light_real.pt --layout stb \
-		--rotation identity --intrinsics stb --out models/bundles --force --default
+		--rotation identity --intrinsics stb --presence-every 1 --out models/bundles --force --default
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -42,6 +42,7 @@ from torch import nn
 
 from adapter.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint, trained_frame
 from adapter.detnet import DetNet
+from adapter.presence import PresenceCrops, default_presence_crops, measure_presence
 from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
                              BundleError, Manifest, rotation_fields, utc_now, valid_bundle_id,
                              verify_bundle, write_json_atomic)
@@ -507,11 +508,26 @@ def input_spec() -> dict:
             "reference_bone": list(REFERENCE_BONE), "frame": "the crop the network saw (mirrored pairs mirrored)"}
 
 
+def _json_safe(value: Any) -> Any:
+    """NaN / inf -> None, recursively (the manifest is strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_crops: ParityCrops | None = None,
                  calibration: ParityCrops | None = None, bundle_id: str | None = None, force: bool = False,
-                 intrinsics: dict | None = None, max_int8_change_mm: float = 5.0) -> Path:
-    """Export, check parity, and write the bundle folder atomically; returns its path.
+                 intrinsics: dict | None = None, max_int8_change_mm: float = 5.0,
+                 presence_crops: PresenceCrops | None = None) -> Path:
+    """Export, check parity, measure the hand-presence rule on the written graph
+    (adapter.presence: `presence_crops`, default every source this machine has), and write
+    the bundle folder atomically; returns its path.
     Raises BundleError (nothing written) when parity fails or the folder exists (unless force)."""
+
     if precision not in ("fp32", "int8"):
         raise BundleError(f"precision must be fp32 or int8, got {precision!r}")
     if precision == "int8" and calibration is None:
@@ -547,6 +563,9 @@ def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_cro
             if change["joint_change_mean_mm"] > max_int8_change_mm:
                 raise BundleError(f"int8 moves joints by {change['joint_change_mean_mm']:.2f} mm on average "
                                   f"(limit {max_int8_change_mm} mm); nothing written")
+        # On the graph the bundle ships (int8 included): its outputs are what serving reads.
+        presence = measure_presence(_session(tmp / MODEL_FILE),
+                                    presence_crops if presence_crops is not None else default_presence_crops())
         ckpt = tmp / CHECKPOINT_FILE
         if src.provenance["kind"] == "published":  # re-adaptation loads this project's format
             save_checkpoint(ckpt, src.model, reference_bone_mm=src.bone_mm, published_source=src.provenance)
@@ -559,6 +578,7 @@ def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_cro
                             rotation=r, rotation_quaternion=q, reference_bone_mm=src.bone_mm, intrinsics=intrinsics,
                             input=input_spec(), joint_names=list(JOINT_NAMES), trunk=trunk, precision=precision,
                             inputs=list(INPUTS), outputs=list(OUTPUTS), provenance=prov, parity=parity,
+                            hand_presence=_json_safe(presence.to_manifest()),
                             files={MODEL_FILE: file_sha256(tmp / MODEL_FILE), CHECKPOINT_FILE: file_sha256(ckpt)})
         write_json_atomic(tmp / MANIFEST, manifest.to_dict())
         verify_bundle(tmp)
@@ -598,6 +618,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--intrinsics", help="'stb' or a JSON file {K1, K2}")
     p.add_argument("--out", type=Path, default=BUNDLES_DIR, help="folder the bundle folder goes into")
     p.add_argument("--bundle-id", help="default: <layout>-<trunk>-<precision>-<hash of source, R, precision>")
+    p.add_argument("--presence-every", type=int, default=2, metavar="N",
+                   help="hand presence: every Nth frame of the real capture (where ../shared has it)")
     p.add_argument("--force", action="store_true", help="replace a bundle of the same id")
     p.add_argument("--default", action="store_true", help=f"also name it in <out>/{DEFAULT_FILE} (the shipped one)")
     a = p.parse_args(argv)
@@ -620,7 +642,9 @@ def main(argv: list[str] | None = None) -> int:
             intr = json.loads(Path(a.intrinsics).read_text())
         except (OSError, ValueError) as exc:
             raise BundleError(f"{a.intrinsics}: cannot read intrinsics JSON ({exc})") from None
-    path = write_bundle(source, a.out, a.precision, crops, calib, a.bundle_id, a.force, intr)
+    presence = default_presence_crops(capture_every=max(1, a.presence_every))
+    path = write_bundle(source, a.out, a.precision, crops, calib, a.bundle_id, a.force, intr,
+                        presence_crops=presence)
     m = verify_bundle(path)
     if a.default:
         (a.out / DEFAULT_FILE).write_text(m.bundle_id + "\n")
@@ -629,7 +653,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"summary: parity max |diff| {par.get('max_abs', float('nan')):.2e} bone units over {par.get('pairs')} pairs, "
           f"argmax flips {par.get('view1', {}).get('argmax_flips', 0) + par.get('view2', {}).get('argmax_flips', 0)}"
           + (f"; int8 joint change {m.parity['int8']['joint_change_mean_mm']:.2f} mm" if "int8" in m.parity else ""))
+    print(presence_table(m.hand_presence))
     return 0
+
+
+def presence_table(hand_presence: dict) -> str:
+    """The manifest's hand-presence figures as a table: per fold and source, the crops and
+    the shares of hand crops found and background crops rejected."""
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f} %"
+
+    lines = [f"hand presence: quality = {hand_presence['weights'][0]:.3f} log mean confidence + "
+             f"{hand_presence['weights'][1]:.3f} log mean bone + {hand_presence['bias']:.3f}; "
+             f"hand_found when quality >= {hand_presence['threshold']:.4f}",
+             "| fold | crops | hand crops | found | background crops | rejected |", "| --- | --- | --- | --- | --- | --- |"]
+    for fold in ("calibration", "held_out"):
+        f = hand_presence[fold]
+        for name in ["all"] + [k for k in f if isinstance(f[k], dict)]:
+            r = f if name == "all" else f[name]
+            lines.append(f"| {fold} | {name} | {r['hand']} | {pct(r['hand_found'])} | {r['background']} | "
+                         f"{pct(r['background_rejected'])} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

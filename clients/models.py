@@ -63,6 +63,8 @@ class ViewPose:
     confidence: list[float]        # (21,) heatmap maxima in [0, 1]
     box: list[float]               # (x0, y0, x1, y1) px: the crop used
     box_source: str                # "request" | "stream" | "full_image"
+    hand_found: bool               # the crop shows a hand (quality >= the bundle's threshold)
+    quality: float                 # the bundle's hand-presence statistic, log-odds of a hand
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,7 @@ class PoseResult:
     hand: str
     view1: ViewPose
     view2: ViewPose
+    hand_found: bool                    # both views show a hand; else fused / disagreement describe none
     fused: FusedPose
     disagreement_deg: Optional[float]   # degrees; None when undefined (degenerate joints)
     timings: Timings

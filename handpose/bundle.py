@@ -10,6 +10,11 @@ A bundle is a folder:
 Loading goes through `verify_bundle`, which refuses (BundleError) a bundle whose manifest is
 malformed or of another schema version, or whose files are missing or changed. The registry
 records `manifest_sha256` when it registers a bundle, so an edited manifest is caught too.
+
+Schema versions: 2 adds `hand_presence` (required), the rule that turns a view's outputs into
+the answer's `hand_found` / `quality`, measured at export (handpose/presence.py). Version 1
+manifests (bundles written before it) still load: `Manifest.presence()` gives them
+handpose.presence.FALLBACK, the shipped light model's rule.
 """
 
 from __future__ import annotations
@@ -27,8 +32,10 @@ from typing import Any
 import numpy as np
 
 from handpose.geometry import matrix_to_quaternion
+from handpose.presence import FALLBACK, HandPresence
 
-SCHEMA_VERSION: int = 1
+SCHEMA_VERSION: int = 2
+SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # 1: no hand_presence (loads with FALLBACK)
 MANIFEST = "manifest.json"
 CHECK = "check.json"
 MODEL_FILE = "model.onnx"
@@ -96,7 +103,15 @@ class Manifest:
     files: dict[str, str]
     model: str = MODEL_FILE
     checkpoint: str | None = CHECKPOINT_FILE
+    hand_presence: dict | None = None  # schema 2: handpose.presence.HandPresence.to_manifest(); None in schema 1
     extra: dict = field(default_factory=dict)  # unknown keys of a newer writer, kept as read
+
+    def presence(self) -> HandPresence:
+        """The bundle's hand-presence rule; FALLBACK (source 'fallback') for a schema-1
+        manifest, which has none."""
+        if self.hand_presence is None:
+            return FALLBACK
+        return HandPresence.from_manifest(self.hand_presence)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (lists for arrays); from_dict(to_dict()) round-trips."""
@@ -109,6 +124,8 @@ class Manifest:
              "precision": self.precision, "inputs": list(self.inputs), "outputs": list(self.outputs),
              "model": self.model, "checkpoint": self.checkpoint,
              "provenance": self.provenance, "parity": self.parity, "files": dict(self.files)}
+        if self.hand_presence is not None:
+            d["hand_presence"] = self.hand_presence
         return {**self.extra, **d}
 
     @classmethod
@@ -123,10 +140,10 @@ class Manifest:
             raise fail("expected a JSON object")
         if "schema_version" not in d:
             raise fail("missing field 'schema_version'")
-        if d["schema_version"] != SCHEMA_VERSION:
+        if d["schema_version"] not in SUPPORTED_SCHEMA_VERSIONS or isinstance(d["schema_version"], bool):
             raise fail(f"schema_version {d['schema_version']!r} is not supported (this reader knows "
-                       f"{SCHEMA_VERSION}); re-export the bundle")
-        missing = [k for k in _REQUIRED if k not in d]
+                       f"{', '.join(map(str, SUPPORTED_SCHEMA_VERSIONS))}); re-export the bundle")
+        missing = [k for k in _REQUIRED + (("hand_presence",) if d["schema_version"] >= 2 else ()) if k not in d]
         if missing:
             raise fail(f"missing field(s) {', '.join(missing)}")
         if not valid_bundle_id(d["bundle_id"]):
@@ -165,14 +182,20 @@ class Manifest:
         for key in ("input", "provenance", "parity"):
             if not isinstance(d[key], dict):
                 raise fail(f"{key} must be an object")
-        known = set(_REQUIRED) | {"intrinsics", "model", "checkpoint"}
+        presence = d.get("hand_presence") if d["schema_version"] >= 2 else None
+        if presence is not None:
+            try:
+                HandPresence.from_manifest(presence)
+            except ValueError as exc:
+                raise fail(str(exc)) from None
+        known = set(_REQUIRED) | {"intrinsics", "model", "checkpoint"} | ({"hand_presence"} if presence is not None else set())
         return cls(schema_version=int(d["schema_version"]), bundle_id=d["bundle_id"], created=str(d["created"]),
                    layout=str(d["layout"]), rotation=r, rotation_quaternion=tuple(float(v) for v in q),
                    reference_bone_mm=float(bone), intrinsics=d.get("intrinsics"), input=d["input"],
                    joint_names=list(d["joint_names"]), trunk=str(d["trunk"]), precision=d["precision"],
                    inputs=list(d["inputs"]), outputs=list(d["outputs"]), provenance=d["provenance"],
                    parity=d["parity"], files=dict(files), model=model, checkpoint=d.get("checkpoint"),
-                   extra={k: v for k, v in d.items() if k not in known})
+                   hand_presence=presence, extra={k: v for k, v in d.items() if k not in known})
 
 
 def rotation_fields(r: np.ndarray) -> tuple[np.ndarray, tuple[float, float, float, float]]:

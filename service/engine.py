@@ -28,7 +28,12 @@ from handpose.bundle import BundleError, Manifest, verify_bundle
 from handpose.crop import INPUT_SIZE, crop_image, full_image_box, normalise_image
 from handpose.pose import disagreement_deg, postprocess_fused, postprocess_view
 
-IMAGE_CODES = ("image_undecodable", "image_empty", "image_too_large", "box_invalid", "box_outside_image")
+IMAGE_CODES = ("image_undecodable", "image_empty", "image_too_large", "image_too_small", "box_invalid",
+               "box_outside_image", "box_too_small")
+# Below these the crop is an upsampled blur the network answers anyway (a 1x1 PNG got 21
+# joints): refused. Sides in px of the image as sent / of the box in that image.
+MIN_IMAGE_SIDE = 32
+MIN_BOX_SIDE = 16
 
 
 class ImageError(ValueError):
@@ -82,6 +87,7 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096, field: str | None =
     if image.shape[0] * image.shape[1] > max_pixels:
         raise ImageError("image_too_large", f"{what}: {image.shape[1]}x{image.shape[0]} px is more than "
                          f"{max_pixels} pixels", field)
+    _check_side(image.shape[0], image.shape[1], what, field)
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     elif image.dtype != np.uint8:
@@ -151,13 +157,16 @@ class PairInput:
 class ViewOutput:
     """joints_mm (21, 3) mm, wrist-aligned, this camera's frame; uv (21, 2) px in this view's
     original image; confidence (21,) heatmap maxima in [0, 1]; box (4,) the box used, image
-    px; crop_affine (2, 3) full image px -> crop px."""
+    px; crop_affine (2, 3) full image px -> crop px; quality: the bundle's hand-presence
+    statistic (handpose.presence, log-odds of a hand); hand_found: quality >= its threshold."""
 
     joints_mm: np.ndarray
     uv: np.ndarray
     confidence: np.ndarray
     box: np.ndarray
     crop_affine: np.ndarray
+    quality: float
+    hand_found: bool
 
 
 @dataclass(frozen=True)
@@ -173,6 +182,18 @@ class PairOutput:
     disagreement_deg: float
     bundle_id: str
 
+    @property
+    def hand_found(self) -> bool:
+        """Both views show a hand: only then are the fused joints and the disagreement about
+        one (they are computed either way)."""
+        return self.view1.hand_found and self.view2.hand_found
+
+
+def _check_side(height: int, width: int, what: str, field: str | None) -> None:
+    if min(height, width) < MIN_IMAGE_SIDE:
+        raise ImageError("image_too_small", f"{what}: {width}x{height} px; at least {MIN_IMAGE_SIDE} px a side "
+                         "is needed to show a hand", field)
+
 
 def _check_image(image: np.ndarray, field: str) -> np.ndarray:
     if not isinstance(image, np.ndarray):
@@ -182,13 +203,15 @@ def _check_image(image: np.ndarray, field: str) -> np.ndarray:
     if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3))):
         raise ImageError("image_undecodable", f"{field}: expected (H, W) or (H, W, 3) uint8, "
                          f"got {image.shape} {image.dtype}", field)
+    _check_side(image.shape[0], image.shape[1], field, field)
     return image[..., 0] if image.ndim == 3 and image.shape[2] == 1 else image
 
 
 def check_box(box: Sequence[float] | np.ndarray | None, height: int, width: int, field: str) -> np.ndarray:
     """A box (x0, y0, x1, y1) px as float64 (4,); None -> the whole image's square. Raises
-    ImageError box_invalid (not 4 finite numbers, or x1 <= x0 / y1 <= y0) or
-    box_outside_image (no overlap with the image)."""
+    ImageError box_invalid (not 4 finite numbers, or x1 <= x0 / y1 <= y0), box_too_small
+    (the crop's side, max(x1 - x0, y1 - y0), under MIN_BOX_SIDE px) or box_outside_image
+    (no overlap with the image)."""
     if box is None:
         return full_image_box(height, width)
     try:
@@ -200,6 +223,9 @@ def check_box(box: Sequence[float] | np.ndarray | None, height: int, width: int,
     x0, y0, x1, y1 = b
     if not (x1 > x0 and y1 > y0):
         raise ImageError("box_invalid", f"{field}: x1 > x0 and y1 > y0 required, got {b.tolist()}", field)
+    if max(x1 - x0, y1 - y0) < MIN_BOX_SIDE:
+        raise ImageError("box_too_small", f"{field}: {b.tolist()} is {x1 - x0:.1f}x{y1 - y0:.1f} px; the crop needs "
+                         f"at least {MIN_BOX_SIDE} px a side", field)
     if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
         raise ImageError("box_outside_image", f"{field}: {b.tolist()} does not overlap the {width}x{height} image",
                          field)
@@ -219,6 +245,7 @@ class Engine:
         self._session = session
         self._outputs = list(manifest.outputs)
         self.rotation = np.asarray(manifest.rotation, dtype=np.float64)
+        self.presence = manifest.presence()  # FALLBACK for a schema-1 bundle (handpose.bundle)
 
     @classmethod
     def load(cls, bundle_dir: str | Path, options: EngineOptions | None = None) -> "Engine":
@@ -312,8 +339,14 @@ class Engine:
         f1 = postprocess_fused(raw["fused1"], left, scales)
         f2 = postprocess_fused(raw["fused2"], left, scales)
         dis = disagreement_deg(v1.joints, v2.joints, self.rotation)
-        return [PairOutput(ViewOutput(v1.joints[i], v1.uv_full[i], v1.confidence[i], boxes_affines[i][0], a1[i]),
-                           ViewOutput(v2.joints[i], v2.uv_full[i], v2.confidence[i], boxes_affines[i][1], a2[i]),
+        # Presence from the graph's own units (bone units, before any hand scale).
+        q1 = self.presence.quality(raw["confidence1"], raw["joints1"])
+        q2 = self.presence.quality(raw["confidence2"], raw["joints2"])
+        h1, h2 = self.presence.found(q1), self.presence.found(q2)
+        return [PairOutput(ViewOutput(v1.joints[i], v1.uv_full[i], v1.confidence[i], boxes_affines[i][0], a1[i],
+                                      float(q1[i]), bool(h1[i])),
+                           ViewOutput(v2.joints[i], v2.uv_full[i], v2.confidence[i], boxes_affines[i][1], a2[i],
+                                      float(q2[i]), bool(h2[i])),
                            f1[i], f2[i], float(dis[i]), self.bundle_id)
                 for i in range(len(boxes_affines))]
 

@@ -21,7 +21,7 @@ log = logging.getLogger("service")
 
 # The engine's image/box codes and their statuses (INTERFACES.md, service/engine.py).
 IMAGE_STATUS = {"image_undecodable": 400, "image_empty": 400, "image_too_large": 413,
-                "box_invalid": 422, "box_outside_image": 422}
+                "box_invalid": 422, "box_outside_image": 422, "image_too_small": 422, "box_too_small": 422}
 # The registry's refusals and their statuses.
 REGISTRY_STATUS = {"bundle_not_found": 404, "bundle_exists": 409, "bundle_active": 409, "no_previous_bundle": 409,
                    "archive_invalid": 400, "archive_unsafe": 400, "archive_too_large": 413, "bundle_invalid": 422}

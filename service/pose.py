@@ -72,7 +72,8 @@ def decode_base64(text: str, field: str, max_bytes: int) -> bytes:
 
 def _view(out: ViewOutput, source: str) -> ViewPose:
     return ViewPose(joints_mm=out.joints_mm.tolist(), uv_px=out.uv.tolist(), confidence=out.confidence.tolist(),
-                    box=np.asarray(out.box, dtype=np.float64).tolist(), box_source=source)
+                    box=np.asarray(out.box, dtype=np.float64).tolist(), box_source=source,
+                    hand_found=bool(out.hand_found), quality=float(out.quality))
 
 
 class PoseService:
@@ -83,7 +84,7 @@ class PoseService:
         self.registry, self.batcher, self.streams = registry, batcher, streams
         self.retry_after_s = retry_after_s
         self.max_image_bytes, self.max_image_pixels = max_image_bytes, max_image_pixels
-        self.observers: list = []  # callables (PairInput, PairOutput) told of every answered pair; must not block
+        self.observers: list = []  # callables (PairInput, PairOutput) told of every answered pair with a hand in both views; must not block
 
     def _decode(self, data: bytes, field: str) -> np.ndarray:
         if len(data) > self.max_image_bytes:
@@ -128,14 +129,21 @@ class PoseService:
         layout = engine.manifest.layout
         for req, (pair, sources, shape1, shape2), (out, info) in zip(requests, prepared, results):
             out: PairOutput
-            for observe in self.observers:
-                observe(pair, out)
+            # A pair without a hand in both views says nothing of the cameras (the layout alarm)
+            # and is no pair to adapt on (recent pairs); a stream that lost the hand is forgotten,
+            # so its next request falls back to its own boxes or the whole image.
+            if out.hand_found:
+                for observe in self.observers:
+                    observe(pair, out)
             if req.stream is not None:
-                self.streams.record(req.stream, out.view1.uv, out.view2.uv, shape1, shape2)
+                if out.hand_found:
+                    self.streams.record(req.stream, out.view1.uv, out.view2.uv, shape1, shape2)
+                else:
+                    self.streams.forget(req.stream)
             disagreement = float(out.disagreement_deg)
             answers.append(PoseResponse(
                 bundle_id=out.bundle_id, layout=layout, hand=req.hand,
-                view1=_view(out.view1, sources[0]), view2=_view(out.view2, sources[1]),
+                view1=_view(out.view1, sources[0]), view2=_view(out.view2, sources[1]), hand_found=out.hand_found,
                 fused=FusedPose(view1_mm=out.fused1.tolist(), view2_mm=out.fused2.tolist()),
                 disagreement_deg=disagreement if math.isfinite(disagreement) else None,
                 stream=req.stream,

@@ -30,6 +30,11 @@ class ViewPose(BaseModel):
     confidence: list[float] = Field(description="(21,) heatmap maxima in [0, 1]")
     box: list[float] = Field(description="(x0, y0, x1, y1) px: the crop used")
     box_source: BoxSource = Field(description="where the box came from")
+    hand_found: bool = Field(description="the crop shows a hand: quality >= the bundle's threshold (manifest "
+                                         "hand_presence); false: these joints are the network's guess on background")
+    quality: float = Field(description="the bundle's hand-presence statistic, log-odds of a hand (handpose.presence: "
+                                       "from the mean heatmap maximum and the mean bone length); hand_found is "
+                                       "quality >= the bundle's threshold")
 
 
 class FusedPose(BaseModel):
@@ -51,8 +56,10 @@ class PoseResponse(BaseModel):
     hand: Hand
     view1: ViewPose
     view2: ViewPose
+    hand_found: bool = Field(description="both views show a hand; when false, fused and disagreement_deg are still "
+                                         "computed but describe no hand")
     fused: FusedPose
-    disagreement_deg: float | None = Field(description="rotation between the two views' joints after the bundle's R, degrees (null when undefined: degenerate joints)")
+    disagreement_deg: float | None = Field(description="rotation between the two views' joints after the bundle's R, degrees (null when undefined: degenerate joints; computed even when a view has no hand: see hand_found)")
     stream: str | None = None
     timings: Timings
 

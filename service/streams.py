@@ -42,6 +42,11 @@ class StreamTracker:
                 return None
             return entry[1].copy(), entry[2].copy()
 
+    def forget(self, stream: str) -> None:
+        """Drop the stream's boxes (its last answer found no hand)."""
+        with self._lock:
+            self._boxes.pop(stream, None)
+
     def record(self, stream: str, uv1: np.ndarray, uv2: np.ndarray,
                shape1: tuple[int, int], shape2: tuple[int, int]) -> None:
         """Keep boxes from this answer's 2D joints (21, 2) px per view; a box that left its

@@ -125,7 +125,8 @@ async function pose() {
   viewer.result = body;
   drawView(0); drawView(1); draw3d();
   const dis = body.disagreement_deg == null ? "–" : body.disagreement_deg.toFixed(1);
-  $("answer").textContent = `bundle ${body.bundle_id}, layout ${body.layout}, hand ${body.hand}; views disagree by ${dis}°; ` +
+  const found = [body.view1, body.view2].map((v, i) => `view ${i + 1} ${v.hand_found ? "hand" : "NO HAND"} (quality ${v.quality.toFixed(1)})`).join(", ");
+  $("answer").textContent = `bundle ${body.bundle_id}, layout ${body.layout}, hand ${body.hand}; ${found}; views disagree by ${dis}°; ` +
     `server ${body.timings.total_ms.toFixed(0)} ms (inference ${body.timings.inference_ms.toFixed(0)} ms), round trip ${(performance.now() - t0).toFixed(0)} ms`;
   viewer.setStatus("done", "done");
 }
