@@ -87,7 +87,6 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096, field: str | None =
     if image.shape[0] * image.shape[1] > max_pixels:
         raise ImageError("image_too_large", f"{what}: {image.shape[1]}x{image.shape[0]} px is more than "
                          f"{max_pixels} pixels", field)
-    _check_side(image.shape[0], image.shape[1], what, field)
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     elif image.dtype != np.uint8:
@@ -189,7 +188,10 @@ class PairOutput:
         return self.view1.hand_found and self.view2.hand_found
 
 
-def _check_side(height: int, width: int, what: str, field: str | None) -> None:
+def check_image_side(height: int, width: int, field: str) -> None:
+    """Raise ImageError image_too_small for an image under MIN_IMAGE_SIDE px on a side (the
+    pose path's rule; decode_image itself decodes any size)."""
+    what = field
     if min(height, width) < MIN_IMAGE_SIDE:
         raise ImageError("image_too_small", f"{what}: {width}x{height} px; at least {MIN_IMAGE_SIDE} px a side "
                          "is needed to show a hand", field)
@@ -203,7 +205,7 @@ def _check_image(image: np.ndarray, field: str) -> np.ndarray:
     if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3))):
         raise ImageError("image_undecodable", f"{field}: expected (H, W) or (H, W, 3) uint8, "
                          f"got {image.shape} {image.dtype}", field)
-    _check_side(image.shape[0], image.shape[1], field, field)
+    check_image_side(image.shape[0], image.shape[1], field)
     return image[..., 0] if image.ndim == 3 and image.shape[2] == 1 else image
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from service.batching import MicroBatcher, Overloaded
-from service.engine import PairInput, PairOutput, ViewOutput, check_box, decode_image
+from service.engine import PairInput, PairOutput, ViewOutput, check_box, check_image_side, decode_image
 from service.errors import ServiceError
 from service.registry import Registry
 from service.schemas import FusedPose, PoseResponse, Timings, ViewPose
@@ -89,7 +89,9 @@ class PoseService:
     def _decode(self, data: bytes, field: str) -> np.ndarray:
         if len(data) > self.max_image_bytes:
             raise ServiceError(413, "image_too_large", f"{field}: {len(data)} bytes, over the {self.max_image_bytes} limit", field)
-        return decode_image(data, max_pixels=self.max_image_pixels, field=field)
+        image = decode_image(data, max_pixels=self.max_image_pixels, field=field)
+        check_image_side(image.shape[0], image.shape[1], field)
+        return image
 
     def _prepare(self, req: PoseRequest) -> tuple[PairInput, tuple[str, str], tuple, tuple]:
         """Decode and pick the boxes (runs in a worker thread: decoding is CPU work)."""
