@@ -17,7 +17,10 @@ graph initializer and M R M (M = diag(-1, 1, 1)) for mirrored pairs. Un-mirrorin
 handpose.pose's job, shared with the torch path.
 
 Before anything is written, ONNX Runtime must match torch on crops at hand (`parity`);
-a bundle that fails is refused. The folder is written under a temporary name and renamed,
+a bundle that fails is refused. Then the hand-presence rule behind every answer's
+`hand_found` / `quality` is measured on the written graph (adapter/presence.py: hand and
+background crops, real where ../shared has them, STB and synthetic always) and stored as
+the manifest's `hand_presence`; the command prints its rates. The folder is written under a temporary name and renamed,
 so a crash never leaves a half bundle. --precision int8 writes an ONNX Runtime static QDQ
 quantisation (per-channel weights) calibrated on unlabeled headset crops; its change
 against the fp32 graph is measured and recorded instead of the fp32 parity.
@@ -618,7 +621,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--intrinsics", help="'stb' or a JSON file {K1, K2}")
     p.add_argument("--out", type=Path, default=BUNDLES_DIR, help="folder the bundle folder goes into")
     p.add_argument("--bundle-id", help="default: <layout>-<trunk>-<precision>-<hash of source, R, precision>")
-    p.add_argument("--presence-every", type=int, default=2, metavar="N",
+    p.add_argument("--presence-every", type=int, default=4, metavar="N",
                    help="hand presence: every Nth frame of the real capture (where ../shared has it)")
     p.add_argument("--force", action="store_true", help="replace a bundle of the same id")
     p.add_argument("--default", action="store_true", help=f"also name it in <out>/{DEFAULT_FILE} (the shipped one)")

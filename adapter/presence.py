@@ -5,7 +5,8 @@ Hand crops and background crops, each tagged with where it came from and its fol
 ('calibration': the fit and the threshold are chosen on it; 'held_out': the rates are
 measured on it):
 - the real capture of ../shared/data (real_pairs + multiview_real), where present: every
-  second frame of each camera, the hand cropped around the detector's box
+  `capture_every`-th frame of each camera (export's --presence-every, 4 by default, 1 for
+  the shipped bundle), the hand cropped around the detector's box
   (adapter.data.real_pairs) and one background crop of that frame away from the hand (no
   overlap with the hand's box, side 0.6-1.4x the hand's). Folds by camera: cameras 0 and 2
   calibrate, 1 and 3 are held out (other viewpoints, other backgrounds);
@@ -172,7 +173,7 @@ def synthetic_crops(rng: np.random.Generator, frames: int = 4, backgrounds: int 
     return synth, blank
 
 
-def default_presence_crops(seed: int = 0, synthetic_frames: int = 4, capture_every: int = 2) -> PresenceCrops:
+def default_presence_crops(seed: int = 0, synthetic_frames: int = 4, capture_every: int = 4) -> PresenceCrops:
     """Every source this machine has: the real capture (where ../shared is; every
     `capture_every`-th frame), the STB pair, synthetic renders and their backgrounds, blank crops."""
     rng = np.random.default_rng(seed)

@@ -75,6 +75,8 @@ CODES: dict[str, tuple[str, type[ServiceError]]] = {
     "image_too_large": ("ImageTooLarge", BadInput),
     "box_invalid": ("BoxInvalid", BadInput),
     "box_outside_image": ("BoxOutsideImage", BadInput),
+    "image_too_small": ("ImageTooSmall", BadInput),
+    "box_too_small": ("BoxTooSmall", BadInput),
     # requests
     "bad_request": ("BadRequest", BadInput),
     "invalid_request": ("InvalidRequest", BadInput),

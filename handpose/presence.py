@@ -9,9 +9,9 @@ own outputs (no second model), one number per view:
 with c (21,) the heatmap maxima (the answer's `confidence`) and J (21, 3) the joints in bone
 units (the graph's output, before any hand scale): on background the heatmaps are flat and
 the location maps collapse towards a small average hand, so both numbers drop. Measured on
-the shipped model (bench/bench_presence.py): either alone separates real hand crops from
-background crops of the same capture at about 90 % / 90 %; the two together at 95-99 %
-(docs/bundles.md has the figures).
+the shipped model (bench/bench_presence.py): on the calibration crops either alone reaches
+82-85 % on both rates at once (hand crops found, background crops rejected), the two together
+96 %; on held-out real capture crops 98.9 % / 97.7 % (docs/bundles.md has the figures).
 `w`, `bias` (a class-balanced logistic fit, so `quality` is the log-odds of "hand") and the
 threshold are measured at export on hand and background crops (adapter/presence.py) and
 stored in the bundle's manifest (`hand_presence`, handpose/bundle.py), so each model brings
@@ -106,12 +106,12 @@ FALLBACK = HandPresence(weights=(2.5044212710188614, 9.096324818929888), bias=18
 # --------------------------------------------------------------------------- measuring (export)
 
 def fit_presence(hand: np.ndarray, background: np.ndarray, l2: float = 1e-2, steps: int = 2000,
-                 lr: float = 0.5) -> tuple[tuple[float, float], float]:
+                 lr: float = 0.5) -> tuple[tuple[float, ...], float]:
     """Weights and bias of the statistic: a logistic regression of hand (1) against
     background (0), classes weighted equally, L2 `l2` on standardised features (the classes
     are often separable: unregularised, the weights would grow without bound), plain
-    gradient descent for `steps` (deterministic). hand (Nh, 2), background (Nb, 2) features
-    (presence_features) -> ((w1, w2), bias) on the raw features."""
+    gradient descent for `steps` (deterministic). hand (Nh, F), background (Nb, F) features
+    (presence_features: F = 2) -> ((w1, ..., wF), bias) on the raw features."""
     hand, background = np.asarray(hand, np.float64), np.asarray(background, np.float64)
     if len(hand) == 0 or len(background) == 0:
         raise ValueError(f"need hand and background crops to fit on, got {len(hand)} and {len(background)}")
@@ -127,7 +127,7 @@ def fit_presence(hand: np.ndarray, background: np.ndarray, l2: float = 1e-2, ste
         w -= lr * (xn.T @ g + l2 * w)
         b -= lr * g.sum()
     w_raw = w / sd
-    return (float(w_raw[0]), float(w_raw[1])), float(b - w_raw @ mu)
+    return tuple(float(v) for v in w_raw), float(b - w_raw @ mu)
 
 
 def pick_threshold(hand: np.ndarray, background: np.ndarray) -> float:

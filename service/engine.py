@@ -11,7 +11,8 @@ original image (none: the centred square around the whole image, handpose.crop.f
 the project's crop transform to 128x128, gray to 3 channels, a left hand mirrored, pixel /
 255 - 0.5. One batched ONNX Runtime call for all pairs. Post-processing is handpose.pose's
 (the torch path's too): mm from the hand scale, un-mirroring, 2D peaks back to original
-image pixels.
+image pixels. Each view also gets `quality` / `hand_found`, the bundle's hand-presence rule
+(handpose.presence, from the manifest) on the graph's own outputs.
 """
 
 from __future__ import annotations
@@ -191,9 +192,8 @@ class PairOutput:
 def check_image_side(height: int, width: int, field: str) -> None:
     """Raise ImageError image_too_small for an image under MIN_IMAGE_SIDE px on a side (the
     pose path's rule; decode_image itself decodes any size)."""
-    what = field
     if min(height, width) < MIN_IMAGE_SIDE:
-        raise ImageError("image_too_small", f"{what}: {width}x{height} px; at least {MIN_IMAGE_SIDE} px a side "
+        raise ImageError("image_too_small", f"{field}: {width}x{height} px; at least {MIN_IMAGE_SIDE} px a side "
                          "is needed to show a hand", field)
 
 

@@ -141,6 +141,36 @@ def test_a_schema_2_manifest_without_the_rule_or_with_a_bad_one_is_refused(tmp_p
         read_manifest(_copy_shipped(tmp_path / "b", hand_presence=bad))
 
 
+def test_the_rule_is_measured_on_a_clone_without_shared_data(tmp_path: Path, monkeypatch):
+    """Export's measurement with no ../shared: the STB pair, synthetic renders and the
+    generator's backgrounds, blank crops; both folds have hand and background crops."""
+    import onnxruntime as ort
+
+    from adapter.presence import default_presence_crops, measure_presence
+
+    monkeypatch.setenv("S2DHAND_SHARED", str(tmp_path / "no-shared"))
+    crops = default_presence_crops(synthetic_frames=2)
+    assert set(crops.source) == {"stb", "synthetic", "blank"}
+    session = ort.InferenceSession(str(shipped_bundle() / "model.onnx"), providers=["CPUExecutionProvider"])
+    rule = measure_presence(session, crops)
+    assert rule.source == "manifest" and np.isfinite([*rule.weights, rule.bias, rule.threshold]).all()
+    assert rule.figures["sources"] == ["blank", "stb", "synthetic"]
+    for fold in ("calibration", "held_out"):
+        assert rule.figures[fold]["hand"] > 0 and rule.figures[fold]["background"] > 0
+    assert HandPresence.from_manifest(rule.to_manifest()).threshold == rule.threshold
+
+
+@pytest.mark.slow
+def test_a_retrained_model_brings_its_own_rule(synthetic_bundles: Path):
+    """The synthetic-only model exported by the command (tests/jobs_helpers.py) carries a
+    rule of its own, measured on its own outputs, and the engine uses it."""
+    other = synthetic_bundles / (synthetic_bundles / "DEFAULT").read_text().strip()
+    mine, shipped = verify_bundle(other).presence(), verify_bundle(shipped_bundle()).presence()
+    assert mine.source == shipped.source == "manifest"
+    assert mine.weights != shipped.weights and mine.threshold != shipped.threshold
+    assert Engine.load(other).presence == mine
+
+
 # --------------------------------------------------------------------------- the engine (ONNX Runtime)
 
 @pytest.fixture(scope="module")
