@@ -47,9 +47,9 @@ def joints_table(result: M.PoseResult) -> str:
     """The fused joints (view 1's frame, mm) and both views' 2D joints, one row per joint."""
     lines = [f"bundle {result.bundle_id}  layout {result.layout}  hand {result.hand}  "
              f"disagreement {'-' if result.disagreement_deg is None else f'{result.disagreement_deg:.1f}'} deg  "
-             f"{result.timings.total_ms:.0f} ms",
-             "  ".join(f"view {k}: {'hand' if v.hand_found else 'NO HAND'} (quality {v.quality:.1f})"
-                       for k, v in ((1, result.view1), (2, result.view2))),
+             f"{result.timings.total_ms:.0f} ms  "
+             + "  ".join(f"view {k} {'hand' if v.hand_found else 'NO HAND'} (quality {v.quality:.1f})"
+                         for k, v in ((1, result.view1), (2, result.view2))),
              f"{'#':>2} {'joint':<11} {'x mm':>8} {'y mm':>8} {'z mm':>8} {'u1 px':>7} {'v1 px':>7} {'u2 px':>7} {'v2 px':>7} {'conf':>5}"]
     for i, (xyz, uv1, uv2) in enumerate(zip(result.fused.view1_mm, result.view1.uv_px, result.view2.uv_px)):
         conf = min(result.view1.confidence[i], result.view2.confidence[i])
