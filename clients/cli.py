@@ -25,7 +25,7 @@ from typing import Sequence, TextIO
 
 from clients import errors as E
 from clients import models as M
-from clients.client import DEFAULT_URL, Client
+from clients.client import DEFAULT_URL, Client, read_file
 
 JOINTS = ("wrist", "thumb_mcp", "thumb_pip", "thumb_dip", "thumb_tip", "index_mcp", "index_pip", "index_dip",
           "index_tip", "middle_mcp", "middle_pip", "middle_dip", "middle_tip", "ring_mcp", "ring_pip", "ring_dip",
@@ -62,9 +62,6 @@ def _print_json(obj, out: TextIO) -> None:
 
 # --------------------------------------------------------------------------- commands
 def cmd_pose(c: Client, a, out: TextIO) -> int:
-    for p in (a.left, a.right):
-        if not Path(p).is_file():
-            raise FileNotFoundError(f"{p}: no such image file")
     r = c.pose(a.left, a.right, box1=a.box1, box2=a.box2, hand=a.hand, hand_scale_mm=a.hand_scale_mm)
     _print_json(r, out) if a.json else out.write(joints_table(r) + "\n")
     return EXIT_OK
@@ -77,10 +74,18 @@ def _progress_line(job: M.Job, width: int = 30) -> str:
     return f"\r{job.id[:12]} [{bar:<{width}}] {step:>9} {job.state:<11}"
 
 
+def _json_object(text: str, what: str) -> dict:
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise E.InvalidArgument(f"{what}: not JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise E.InvalidArgument(f"{what}: a JSON object, got {text!r}")
+    return value
+
+
 def cmd_adapt(c: Client, a, out: TextIO) -> int:
-    settings = json.loads(a.settings) if a.settings else None
-    if a.pairs is not None and not Path(a.pairs).exists():
-        raise FileNotFoundError(f"{a.pairs}: no such folder or archive of pairs")
+    settings = _json_object(a.settings, "--settings") if a.settings else None
     job = c.adapt(a.layout, pairs=a.pairs, source=a.source, dataset=a.dataset, settings=settings,
                   activate=not a.no_activate)
     if not a.wait:
@@ -124,7 +129,8 @@ def cmd_bundles(c: Client, a, out: TextIO) -> int:
 
 def cmd_layout(c: Client, a, out: TextIO) -> int:
     if a.set:
-        intr = json.loads(Path(a.intrinsics).read_text()) if a.intrinsics else None
+        intr = (_json_object(read_file(a.intrinsics, "intrinsics JSON file").decode("utf-8", "replace"),
+                             a.intrinsics) if a.intrinsics else None)
         layout = c.set_layout(a.set, intr)
     else:
         layout = c.layout()
@@ -161,11 +167,13 @@ def cmd_stream(c: Client, a, out: TextIO) -> int:
         raise RuntimeError("stream needs OpenCV: pip install opencv-python-headless") from None
     sources = [a.video1 if a.video1 is not None else a.camera1, a.video2 if a.video2 is not None else a.camera2]
     if None in sources:
-        raise ValueError("stream: give --video1 and --video2, or --camera1 and --camera2")
+        raise E.InvalidArgument("stream: give --video1 and --video2, or --camera1 and --camera2")
     caps = [cv2.VideoCapture(int(s) if isinstance(s, int) else str(s)) for s in sources]
     for s, cap in zip(sources, caps):
         if not cap.isOpened():
-            raise FileNotFoundError(f"{s}: cannot open this video or camera")
+            if isinstance(s, str) and not Path(s).exists():
+                raise E.LocalFileNotFound(f"{s}: no such video file", s)
+            raise E.LocalFileUnreadable(f"{s}: cannot open this video or camera", str(s))
     stream_id, n, start, lat = f"cli-{os.getpid()}", 0, time.monotonic(), []
     try:
         while a.frames is None or n < a.frames:
@@ -288,6 +296,9 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
     except E.ServiceError as exc:
         err.write(f"error: the service refused the request: {exc}\n")
         return EXIT_REFUSED
+    except E.LocalInputError as exc:
+        err.write(f"error: {exc}\n")
+        return EXIT_USAGE
     except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
         err.write(f"error: {exc}\n")
         return EXIT_USAGE

@@ -27,7 +27,8 @@ from typing import Any, Callable, Iterable, Sequence, Union
 import httpx
 
 from clients import models as M
-from clients.errors import ClientError, ServiceError, Unreachable, error_for
+from clients.errors import (ClientError, InvalidArgument, LocalFileNotFound, LocalFileUnreadable, NotAFolderOfPairs,
+                            ServiceError, Unreachable, error_for)
 
 ImageLike = Union[str, os.PathLike, bytes]
 Box = Union[Sequence[float], None]
@@ -55,17 +56,39 @@ class _Call:
     kwargs: dict[str, Any] = field(default_factory=dict)
 
 
+_IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp"}  # what the service's pairs intake reads
+
+
+def read_file(path: str | os.PathLike, what: str = "file") -> bytes:
+    """The bytes of a local file; LocalFileNotFound / LocalFileUnreadable naming it and `what`
+    it was meant to be (the client's errors, not the built-in ones)."""
+    p = Path(path)
+    try:
+        return p.read_bytes()
+    except FileNotFoundError:
+        raise LocalFileNotFound(f"{p}: no such {what}", str(p)) from None
+    except IsADirectoryError:
+        raise LocalFileUnreadable(f"{p}: is a folder, not a {what}", str(p)) from None
+    except OSError as exc:
+        raise LocalFileUnreadable(f"{p}: cannot read this {what} ({exc.strerror or exc})", str(p)) from None
+
+
 def _read(image: ImageLike) -> bytes:
-    return bytes(image) if isinstance(image, (bytes, bytearray)) else Path(image).read_bytes()
+    return bytes(image) if isinstance(image, (bytes, bytearray)) else read_file(image, "image file")
+
+
+def _box_values(box: Sequence[float]) -> list[float]:
+    try:
+        values = [float(v) for v in box]
+    except (TypeError, ValueError):
+        raise InvalidArgument(f"a box is 4 numbers (x0, y0, x1, y1) px, got {box!r}") from None
+    if len(values) != 4:
+        raise InvalidArgument(f"a box is 4 numbers (x0, y0, x1, y1) px, got {len(values)}")
+    return values
 
 
 def _box_text(box: Box) -> str | None:
-    if box is None:
-        return None
-    values = [float(v) for v in box]
-    if len(values) != 4:
-        raise ValueError(f"a box is 4 numbers (x0, y0, x1, y1), got {len(values)}")
-    return ",".join(repr(v) for v in values)
+    return None if box is None else ",".join(repr(v) for v in _box_values(box))
 
 
 def _b64(image: ImageLike) -> str:
@@ -76,12 +99,36 @@ def _json(cls):
     return lambda r: M.from_json(cls, r.json())
 
 
+def check_pairs_folder(folder: str | os.PathLike) -> int:
+    """The number of pairs in a folder of pairs: images (PNG, JPEG, BMP) of the same name in its
+    view1/ and view2/ (view1/0001.png with view2/0001.png). NotAFolderOfPairs when the folder,
+    view1/ or view2/ is missing or no name is in both; LocalFileNotFound when nothing is there."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise LocalFileNotFound(f"{folder}: no such folder of pairs", str(folder))
+    if not folder.is_dir():
+        raise NotAFolderOfPairs(f"{folder}: not a folder (a folder of pairs holds view1/ and view2/)", str(folder))
+    missing = [v for v in ("view1", "view2") if not (folder / v).is_dir()]
+    if missing:
+        raise NotAFolderOfPairs(f"{folder}: no {' or '.join(m + '/' for m in missing)}; a folder of pairs holds "
+                                "view1/ and view2/, images of the same name in both (view1/0001.png, view2/0001.png)",
+                                str(folder))
+
+    def names(view: str) -> set[str]:
+        return {p.stem for p in (folder / view).iterdir() if p.is_file() and p.suffix.lower() in _IMAGE_EXT}
+
+    both = names("view1") & names("view2")
+    if not both:
+        raise NotAFolderOfPairs(f"{folder}: no image name is in both view1/ and view2/ (PNG, JPEG or BMP of the "
+                                "same name make a pair)", str(folder))
+    return len(both)
+
+
 def pack_pairs(folder: str | os.PathLike) -> bytes:
     """A folder of pairs (view1/, view2/, optional crops.json) as .tar.gz bytes, members under
-    'pairs/'. Raises ValueError naming the folder when view1/ or view2/ is missing."""
+    'pairs/'. The folder is checked first (check_pairs_folder: NotAFolderOfPairs naming it)."""
     folder = Path(folder)
-    if not (folder / "view1").is_dir() or not (folder / "view2").is_dir():
-        raise ValueError(f"{folder}: a folder of pairs holds view1/ and view2/ (same file names); not found")
+    check_pairs_folder(folder)
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz") as tar:
         for p in sorted(folder.rglob("*")):
@@ -112,8 +159,8 @@ class _Api:
 
     def _pose_many(self, pairs: Iterable[Pair]) -> _Call:
         body = {"pairs": [{"view1": _b64(p.view1), "view2": _b64(p.view2),
-                           "box1": None if p.box1 is None else [float(v) for v in p.box1],
-                           "box2": None if p.box2 is None else [float(v) for v in p.box2],
+                           "box1": None if p.box1 is None else _box_values(p.box1),
+                           "box2": None if p.box2 is None else _box_values(p.box2),
                            "hand": p.hand, "hand_scale_mm": p.hand_scale_mm} for p in pairs]}
         return _Call("POST", "/v1/pose/batch", _json(M.PoseBatch), kwargs={"json": body})
 
@@ -135,8 +182,9 @@ class _Api:
         return _Call("GET", f"/v1/bundles/{bundle_id}/archive", parse)
 
     def _upload_bundle(self, archive: str | os.PathLike | bytes, activate: bool = False) -> _Call:
+        content = bytes(archive) if isinstance(archive, (bytes, bytearray)) else read_file(archive, "bundle archive")
         return _Call("POST", "/v1/bundles", _json(M.BundleInfo), admin=True,
-                     kwargs={"content": _read(archive), "params": {"activate": str(bool(activate)).lower()},
+                     kwargs={"content": content, "params": {"activate": str(bool(activate)).lower()},
                              "headers": {"Content-Type": "application/gzip"}})
 
     def _activate_bundle(self, bundle_id: str) -> _Call:
@@ -152,11 +200,19 @@ class _Api:
     def _adapt(self, layout: str | None = None, pairs: str | os.PathLike | bytes | None = None,
                source: str | None = None, dataset: str | None = None, settings: dict | None = None,
                activate: bool = True) -> _Call:
+        if settings is not None and not isinstance(settings, dict):
+            raise InvalidArgument(f"settings: a dict of adapt options by name, e.g. {{'epochs': 1}}; got {settings!r}")
         if pairs is not None:
             if isinstance(pairs, (bytes, bytearray)):
                 archive = bytes(pairs)
+            elif Path(pairs).is_dir():
+                archive = pack_pairs(pairs)
+            elif not Path(pairs).exists():
+                raise LocalFileNotFound(f"{pairs}: no such folder or archive of pairs (a folder holds view1/ and "
+                                        "view2/, images of the same name in both; or a .tar / .tar.gz / .zip of one)",
+                                        str(pairs))
             else:
-                archive = pack_pairs(pairs) if Path(pairs).is_dir() else Path(pairs).read_bytes()
+                archive = read_file(pairs, "archive of pairs")
             data = {"settings": json.dumps(settings or {}), "activate": str(bool(activate)).lower()}
             if layout is not None:
                 data["layout"] = layout
@@ -230,7 +286,7 @@ class _Base(_Api):
         """base_url: the service; token: the admin token (env S2DHAND_ADMIN_TOKEN when None);
         timeout: seconds to wait for an answer; retries: 503 + Retry-After retries."""
         if timeout is None or timeout <= 0 or connect_timeout is None or connect_timeout <= 0:
-            raise ValueError("timeouts must be positive seconds (a call never waits forever)")
+            raise InvalidArgument("timeouts must be positive seconds (a call never waits forever)")
         self.base_url = base_url.rstrip("/")
         self.token = token if token is not None else os.environ.get("S2DHAND_ADMIN_TOKEN")
         self.timeout = httpx.Timeout(timeout, connect=connect_timeout)
@@ -375,4 +431,4 @@ def _install() -> None:
 
 
 _install()
-__all__ = ["Client", "AsyncClient", "Pair", "pack_pairs", "ClientError", "ServiceError", "Unreachable", "DEFAULT_URL"]
+__all__ = ["Client", "AsyncClient", "Pair", "pack_pairs", "check_pairs_folder", "read_file", "ClientError", "ServiceError", "Unreachable", "DEFAULT_URL"]

@@ -2,6 +2,11 @@
 "field"}}), grouped under a few bases a caller can catch at once:
 
     ClientError                      anything this client raises
+    ├── LocalInputError              refused here, before any request: a local file or argument (.code)
+    │   ├── LocalFileNotFound        an image, archive or JSON file that is not there (also FileNotFoundError)
+    │   ├── LocalFileUnreadable      a path that is a folder where a file is wanted, or unreadable
+    │   ├── NotAFolderOfPairs        a folder without view1/ and view2/ holding images of the same names
+    │   └── InvalidArgument          a box that is not 4 numbers, settings that are not a JSON object, ...
     ├── Unreachable                  no connection / timed out (the service is down or elsewhere)
     └── ServiceError                 the service answered 4xx/5xx; .status .code .message .field
         ├── BadInput                 an image, box, field or body the service refused (400/413/415/422)
@@ -11,7 +16,9 @@
         ├── Unavailable              overloaded or no bundle loaded (503); .retry_after_s
         └── InternalError            a bug on the service side (500)
 
-`error_for(status, body)` picks the class by code (an unknown code: by status)."""
+`error_for(status, body)` picks the class by code (an unknown code: by status). A
+LocalInputError is also a ValueError (LocalFileNotFound also a FileNotFoundError), so code
+written against the built-in errors keeps working; the command line exits 2 for it."""
 
 from __future__ import annotations
 
@@ -20,6 +27,41 @@ from typing import Any
 
 class ClientError(Exception):
     """Everything this client raises."""
+
+
+class LocalInputError(ClientError, ValueError):
+    """Refused by the client before sending: a local file or argument it cannot use; `code`
+    names which (the service's codes never start with ``local_``), `path` the file if any."""
+
+    code = "local_input"
+
+    def __init__(self, message: str, path: str | None = None):
+        super().__init__(f"{self.code}: {message}")
+        self.message, self.path = message, path
+
+
+class LocalFileNotFound(LocalInputError, FileNotFoundError):
+    """An image, archive or JSON file that is not there."""
+
+    code = "local_file_not_found"
+
+
+class LocalFileUnreadable(LocalInputError):
+    """A path that is a folder where a file is wanted, or a file that cannot be read."""
+
+    code = "local_file_unreadable"
+
+
+class NotAFolderOfPairs(LocalInputError):
+    """A folder given as pairs without view1/ and view2/ holding images of the same names."""
+
+    code = "local_not_pairs"
+
+
+class InvalidArgument(LocalInputError):
+    """An argument the client cannot send as given (a box of 3 numbers, settings not a JSON object)."""
+
+    code = "local_invalid_argument"
 
 
 class Unreachable(ClientError):

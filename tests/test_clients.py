@@ -83,6 +83,47 @@ def test_timeouts_are_always_set():
         assert c._http.timeout.read and c._http.timeout.connect
 
 
+def test_local_input_is_refused_before_sending_with_the_clients_own_errors(tmp_path):
+    """A local file or argument the client cannot use raises a LocalInputError (a ClientError,
+    and still a ValueError / FileNotFoundError) with a local_* code, before any request: the
+    URL here has no service, so a request would raise Unreachable instead."""
+    (tmp_path / "only_view1" / "view1").mkdir(parents=True)
+    unpaired = tmp_path / "unpaired"
+    for view, name in (("view1", "a.png"), ("view2", "b.png")):
+        (unpaired / view).mkdir(parents=True)
+        (unpaired / view / name).write_bytes(LEFT.read_bytes())
+    with Client("http://127.0.0.1:1", token="t") as c:
+        cases = [(lambda: c.pose(tmp_path / "missing.png", RIGHT), E.LocalFileNotFound, "missing.png"),
+                 (lambda: c.pose(tmp_path, RIGHT), E.LocalFileUnreadable, "is a folder"),
+                 (lambda: c.pose(LEFT, RIGHT, box1=(1, 2, 3)), E.InvalidArgument, "4 numbers"),
+                 (lambda: c.pose_many([Pair(LEFT, RIGHT, box2=("a", 1, 2, 3))]), E.InvalidArgument, "4 numbers"),
+                 (lambda: c.adapt("rig2", pairs=tmp_path / "pairs"), E.LocalFileNotFound, "view1/ and view2/"),
+                 (lambda: c.adapt("rig2", pairs=tmp_path / "only_view1"), E.NotAFolderOfPairs, "no view2/"),
+                 (lambda: c.adapt("rig2", pairs=unpaired), E.NotAFolderOfPairs, "no image name is in both"),
+                 (lambda: c.adapt("rig2", dataset="d", settings="epochs=1"), E.InvalidArgument, "settings"),
+                 (lambda: c.upload_bundle(tmp_path / "b.tar.gz"), E.LocalFileNotFound, "bundle archive")]
+        for call, cls, text in cases:
+            with pytest.raises(cls, match=re.escape(text)) as info:
+                call()
+            err = info.value
+            assert isinstance(err, E.LocalInputError) and isinstance(err, E.ClientError) and isinstance(err, ValueError)
+            assert err.code.startswith("local_") and str(err).startswith(err.code + ": ")
+    assert issubclass(E.LocalFileNotFound, FileNotFoundError)
+    assert not set(E.CODES) & {cls.code for cls in (E.LocalInputError, E.LocalFileNotFound, E.LocalFileUnreadable,
+                                                     E.NotAFolderOfPairs, E.InvalidArgument)}
+
+
+def test_cli_local_input_errors_exit_2_before_any_request(tmp_path):
+    (tmp_path / "not_pairs").mkdir()
+    for args, text in ((["adapt", "--pairs", str(tmp_path / "not_pairs")], "local_not_pairs"),
+                       (["adapt", "--pairs", str(tmp_path / "nowhere")], "local_file_not_found"),
+                       (["adapt", "--dataset", "d", "--settings", "[1]"], "local_invalid_argument"),
+                       (["layout", "--set", "rig2", "--intrinsics", str(tmp_path / "K.json")], "local_file_not_found"),
+                       (["pose", str(tmp_path / "missing.png"), str(RIGHT)], "local_file_not_found")):
+        r = _cli(*args, url="http://127.0.0.1:1")
+        assert r.returncode == 2 and text in r.stderr, (args, r.stderr)
+
+
 # --------------------------------------------------------------------------- every method, sync
 def test_health_and_pose_match_the_raw_answer(client, server):
     assert client.health() == M.Health(status="ok")
