@@ -8,7 +8,9 @@ bundle to start from, the folder new bundles go into, and adapt settings. The wo
 
 1. running: holds out every 5th pair for the check, adapts the active bundle's checkpoint on
    the rest (adapter.adapt, resumable: a re-claimed interrupted job continues from
-   <work>/adapt/last.pt), recording each step's losses in the store;
+   <work>/adapt/last.pt), recording each step's losses in the store; the job's settings over
+   service.jobs.JOB_DEFAULTS, and a batch_size the job does not set fitted to its pairs
+   (adapt's 32 at most);
 2. exporting: writes the adapted network and its learned R as a bundle (adapter.export,
    parity-checked on the job's own pairs);
 3. checking: the label-free check (adapter.check) against the active network with R
@@ -41,6 +43,17 @@ from service import jobs as J
 from service.jobs import Job, JobStore
 
 MIN_PAIRS = 16  # below this the held-out fifth says nothing
+
+
+def _adapt_default(name: str):
+    from dataclasses import fields
+
+    from adapter.adapt import AdaptConfig
+
+    return next(f.default for f in fields(AdaptConfig) if f.name == name)
+
+
+_ADAPT_BATCH_SIZE: int = _adapt_default("batch_size")
 
 
 class JobFailed(RuntimeError):
@@ -120,10 +133,19 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
     min_pairs = int(spec.get("min_pairs", MIN_PAIRS))
     if len(pairs) < min_pairs:
         raise JobFailed("too_few_pairs", f"{len(pairs)} usable pairs in {pairs_dir}, at least {min_pairs} needed")
-    train_idx, held_idx = split_holdout(len(pairs), int(spec.get("holdout_every", 5)))
-    settings = dict(spec.get("settings", {}))
+    holdout_every = int(spec.get("holdout_every", J.HOLDOUT_EVERY))
+    train_idx, held_idx = split_holdout(len(pairs), holdout_every)
+    settings = {**J.JOB_DEFAULTS, **spec.get("settings", {})}  # the job's own settings win
     if settings.get("limit"):  # adapt's --limit: the first N pairs of the adaptation part
         train_idx = train_idx[:settings["limit"]]
+    # The intake checked the job's batch_size on its count of pairs; the pairs loaded here
+    # (decoded once more) could be fewer: refused naming the settings key, not adapt's flag.
+    refusal = J.batch_refusal(settings, len(train_idx), len(pairs), holdout_every)
+    if refusal:
+        raise JobFailed("invalid_settings", refusal)
+    # No batch_size of its own: adapt's default (the paper's 32) fitted to the pairs, so a job
+    # the intake accepted (S2DHAND_MIN_PAIRS, 16 by default) runs rather than failing on one batch.
+    settings.setdefault("batch_size", min(_ADAPT_BATCH_SIZE, len(train_idx)))
     ti = torch.from_numpy(train_idx)
     train = PairSet(pairs.images1[ti], pairs.images2[ti], pairs.frames[train_idx])
     if settings.get("beta") == "inf":

@@ -10,7 +10,9 @@
 The service: --url or S2DHAND_URL (default http://127.0.0.1:8000); the admin token: --token or
 S2DHAND_ADMIN_TOKEN. Exit codes: 0 ok, 1 the service refused the request, 2 bad usage or a
 local file, 3 service not reachable, 4 admin token missing or wrong, 5 service unavailable
-(overloaded, no bundle), 6 an adaptation finished other than done."""
+(overloaded, no bundle), 6 an adaptation finished other than done (or done, and its
+bundle could not be activated). `adapt --wait` returns once the job has ended and, when done,
+its bundle's activation is known."""
 
 from __future__ import annotations
 
@@ -71,7 +73,8 @@ def _progress_line(job: M.Job, width: int = 30) -> str:
     frac = job.fraction
     bar = "#" * int(round((frac or 0) * width))
     step = f"{job.progress.get('step', 0)}/{job.progress.get('total', '?')}" if job.progress else "-"
-    return f"\r{job.id[:12]} [{bar:<{width}}] {step:>9} {job.state:<11}"
+    state = "activating" if job.activation == "pending" else job.state
+    return f"\r{job.id[:12]} [{bar:<{width}}] {step:>9} {state:<11}"
 
 
 def _json_object(text: str, what: str) -> dict:
@@ -98,8 +101,9 @@ def cmd_adapt(c: Client, a, out: TextIO) -> int:
         _print_json(job, out)
     else:
         out.write(f"job {job.id} {job.state}" + (f": bundle {job.bundle}" + (" (active)" if job.activated else "")
-                                                 if job.bundle else "") + (f"; {job.error}" if job.error else "") + "\n")
-    return EXIT_OK if job.state == "done" else EXIT_JOB
+                                                 if job.bundle else "") + (f"; {job.error}" if job.error else "")
+                  + (f"; not activated: {job.activation_error}" if job.activation == "failed" else "") + "\n")
+    return EXIT_OK if job.state == "done" and job.activation != "failed" else EXIT_JOB
 
 
 def cmd_bundles(c: Client, a, out: TextIO) -> int:
@@ -245,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--dataset", help="a data set under the service's data folder")
     s.add_argument("--settings", help="adapt options as JSON text, e.g. '{\"epochs\": 1}'")
     s.add_argument("--no-activate", action="store_true", help="keep serving the old bundle when it is done")
-    s.add_argument("--wait", action="store_true", help="follow the job with a progress bar until it finishes")
+    s.add_argument("--wait", action="store_true", help="follow the job with a progress bar until it has ended and, "
+                   "when done, its bundle is activated (or failed to be)")
     s.add_argument("--wait-timeout", dest="timeout", type=float, default=3600.0)
     s.add_argument("--poll", type=float, default=1.0, help="seconds between progress polls")
     s.add_argument("--json", action="store_true")

@@ -56,9 +56,6 @@ class _Call:
     kwargs: dict[str, Any] = field(default_factory=dict)
 
 
-_IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp"}  # what the service's pairs intake reads
-
-
 def read_file(path: str | os.PathLike, what: str = "file") -> bytes:
     """The bytes of a local file; LocalFileNotFound / LocalFileUnreadable naming it and `what`
     it was meant to be (the client's errors, not the built-in ones)."""
@@ -99,10 +96,11 @@ def _json(cls):
     return lambda r: M.from_json(cls, r.json())
 
 
-def check_pairs_folder(folder: str | os.PathLike) -> int:
-    """The number of pairs in a folder of pairs: images (PNG, JPEG, BMP) of the same name in its
-    view1/ and view2/ (view1/0001.png with view2/0001.png). NotAFolderOfPairs when the folder,
-    view1/ or view2/ is missing or no name is in both; LocalFileNotFound when nothing is there."""
+def check_pairs_folder(folder: str | os.PathLike) -> Path:
+    """`folder` when it is a folder of pairs: view1/ and view2/ beside each other, holding images
+    (PNG, JPEG) of the same name in both (view1/0001.png with view2/0001.png; how many pair up,
+    the service counts: too_few_pairs). LocalFileNotFound when nothing is there,
+    NotAFolderOfPairs when it is a file or view1/ or view2/ is missing."""
     folder = Path(folder)
     if not folder.exists():
         raise LocalFileNotFound(f"{folder}: no such folder of pairs", str(folder))
@@ -113,15 +111,7 @@ def check_pairs_folder(folder: str | os.PathLike) -> int:
         raise NotAFolderOfPairs(f"{folder}: no {' or '.join(m + '/' for m in missing)}; a folder of pairs holds "
                                 "view1/ and view2/, images of the same name in both (view1/0001.png, view2/0001.png)",
                                 str(folder))
-
-    def names(view: str) -> set[str]:
-        return {p.stem for p in (folder / view).iterdir() if p.is_file() and p.suffix.lower() in _IMAGE_EXT}
-
-    both = names("view1") & names("view2")
-    if not both:
-        raise NotAFolderOfPairs(f"{folder}: no image name is in both view1/ and view2/ (PNG, JPEG or BMP of the "
-                                "same name make a pair)", str(folder))
-    return len(both)
+    return folder
 
 
 def pack_pairs(folder: str | os.PathLike) -> bytes:
@@ -273,6 +263,10 @@ DOCS = {"health": "GET /healthz: the process is up.",
         "set_layout": "PUT /v1/layout: register the layout's name and, where known, its intrinsics."}
 
 
+def _still(job: M.Job) -> str:
+    return "done, its bundle not yet activated" if job.activation == "pending" else job.state
+
+
 def _retry_after(r: httpx.Response) -> float | None:
     try:
         return max(0.0, float(r.headers["retry-after"]))
@@ -341,17 +335,19 @@ class Client(_Base):
 
     def wait(self, job_id: str, timeout_s: float = 3600.0, poll_s: float = 1.0,
              on_progress: Callable[[M.Job], None] | None = None) -> M.Job:
-        """Poll a job until it is finished (done, rejected, failed, cancelled) and return it;
-        on_progress(job) after every poll. TimeoutError after timeout_s."""
+        """Poll a job until it is settled and return it: finished (done, rejected, failed,
+        cancelled) and, when done with activate asked for, its bundle activated or its
+        activation failed (job.activation); on_progress(job) after every poll. TimeoutError
+        after timeout_s."""
         end = time.monotonic() + timeout_s
         while True:
             job = self.job(job_id)
             if on_progress:
                 on_progress(job)
-            if job.finished:
+            if job.settled:
                 return job
             if time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.state} after {timeout_s:g} s")
+                raise TimeoutError(f"job {job_id} still {_still(job)} after {timeout_s:g} s")
             time.sleep(poll_s)
 
     def close(self) -> None:
@@ -391,10 +387,10 @@ class AsyncClient(_Base):
             job = await self.job(job_id)
             if on_progress:
                 on_progress(job)
-            if job.finished:
+            if job.settled:
                 return job
             if time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.state} after {timeout_s:g} s")
+                raise TimeoutError(f"job {job_id} still {_still(job)} after {timeout_s:g} s")
             await asyncio.sleep(poll_s)
 
     async def aclose(self) -> None:

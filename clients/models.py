@@ -152,10 +152,20 @@ class Job:
     error: Optional[str]
     attempts: int
     cancel_requested: bool
+    # What became of activating its bundle: None (nothing to await: not done, activate=false, or
+    # a service from before this field), "pending" (done, not yet activated), "activated", "failed".
+    activation: Optional[str] = None
+    activation_error: Optional[str] = None
 
     @property
     def finished(self) -> bool:
         return self.state in TERMINAL_STATES
+
+    @property
+    def settled(self) -> bool:
+        """Finished, and where its bundle is to be activated, activated or failed to be:
+        nothing about this job changes any more."""
+        return self.finished and self.activation != "pending"
 
     @property
     def fraction(self) -> float | None:

@@ -388,6 +388,10 @@ class Adaptations:
                 raise IntakeError(422, "too_few_pairs",
                                   f"{count.usable} usable pairs ({count.unpaired} unpaired and {count.undecodable} "
                                   f"undecodable files skipped), at least {cfg.min_pairs} needed", "pairs")
+            # A job accepted is a job that can run: its own batch_size against the pairs it adapts on.
+            refusal = J.batch_refusal(settings, J.adaptation_pairs(count.usable, settings), count.usable)
+            if refusal:
+                raise IntakeError(422, "invalid_settings", refusal, "settings.batch_size")
             layout_info = self.layout()
             intr = layout_info.get("intrinsics") if layout_info.get("name") == layout else None
             spec = {"layout": layout, "source": {**source, "pairs": count.usable, "skipped_unpaired": count.unpaired,

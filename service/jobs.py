@@ -141,13 +141,25 @@ class Job:
     def live(self) -> bool:
         return self.state in LIVE
 
+    @property
+    def activation(self) -> str | None:
+        """What became of activating the job's bundle: None where there is none to await (not
+        done, or activate=false), "pending" (done; the service has not activated it yet),
+        "activated", or "failed" (result's activation_error says why)."""
+        if self.state != DONE or not self.spec.get("activate"):  # as Adaptations.tick reads it
+            return None
+        if "activated" not in self.result:
+            return "pending"
+        return "activated" if self.result["activated"] else "failed"
+
     def to_dict(self) -> dict[str, Any]:
         """The JSON form the API answers with."""
         return {"id": self.id, "layout": self.layout, "state": self.state, "created": self.created,
                 "updated": self.updated, "source": self.spec.get("source"),
                 "settings": self.spec.get("settings", {}), "base_bundle": self.spec.get("base_bundle_id"),
                 "progress": self.progress, "bundle": self.result.get("bundle_id"),
-                "activated": bool(self.result.get("activated", False)), "check": self.result.get("check"),
+                "activated": bool(self.result.get("activated", False)), "activation": self.activation,
+                "activation_error": self.result.get("activation_error"), "check": self.result.get("check"),
                 "error": self.error, "attempts": self.attempts, "cancel_requested": self.cancel_requested}
 
 
@@ -415,7 +427,35 @@ SETTINGS = {
     "weight_3d": lambda v: v in ("teacher", "peak", "label"), "precision": lambda v: v in ("fp32", "bf16", "auto"),
     "bf16": lambda v: isinstance(v, bool),  # the old form of precision (true: bf16, false: fp32)
     "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
+    "loss_readout": _num(0.0, 1000.0),
 }
+# What a job gets where its settings are silent and the `adapt` command's default is not the
+# right one for a job (the worker applies them; a job's own settings win):
+# loss_readout: MEASURED_BELOW (bench/results/real_adapt.json; docs/jobs.md).
+JOB_DEFAULTS: dict[str, Any] = {}
+HOLDOUT_EVERY = 5  # the worker holds out every 5th pair for the check (adapter.check.split_holdout)
+
+
+def adaptation_pairs(usable: int, settings: dict[str, Any], holdout_every: int = HOLDOUT_EVERY) -> int:
+    """How many of a job's `usable` pairs the worker adapts on: all but every
+    `holdout_every`-th (held out for the check; adapter.check.split_holdout's rule), then at
+    most settings["limit"] when set."""
+    n = usable - usable // holdout_every if holdout_every > 1 else usable
+    limit = settings.get("limit") or 0
+    return min(n, limit) if limit else n
+
+
+def batch_refusal(settings: dict[str, Any], adapting: int, usable: int, holdout_every: int = HOLDOUT_EVERY) -> str | None:
+    """Why a job's own `batch_size` cannot run on the pairs it adapts on (more than one batch
+    is needed for a step), naming the settings key; None when it can or the job sets none (the
+    worker then fits the batch to the pairs)."""
+    batch = settings.get("batch_size")
+    if batch is None or batch <= adapting:
+        return None
+    limit = f", then settings.limit {settings['limit']}" if settings.get("limit") else ""
+    return (f"settings.batch_size {batch} is more than the {adapting} pairs this job adapts on ({usable} usable, "
+            f"every {holdout_every}th held out for the check{limit}): send a batch_size of {adapting} or less, "
+            "leave it out (the batch is then fitted to the pairs), or send more pairs")
 
 
 class SettingsError(JobError):

@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from adapter.paths import BUNDLES_DIR, REPO_ROOT
+from adapter.paths import BUNDLES_DIR, REPO_ROOT, STB_DIR
 from service.jobs import Job, JobStore
 
 # Tiny and fp32 (bf16 is emulated on CPUs without native bf16, 130-160 s a step; fixed, not
@@ -52,6 +52,30 @@ def render_pairs(out: Path, frames: int = 20, rig: str = "headset2", seed: int =
     intr = write_pair_folder(root, "adapt", ("top_left", "top_right"), pairs)
     (out / f"{rig}_intrinsics.json").write_text(json.dumps(intr))
     return pairs, intr
+
+
+def stb_pairs(folder: Path, n: int = 16, seed: int = 0) -> Path:
+    """A folder of n real pairs, cheaply (view1/NAME.png beside view2/NAME.png, as the README
+    asks for): crops of the STB pair around its boxes (assets/stb/boxes.json), shifted and
+    scaled a little, mirrored to a right hand."""
+    import cv2
+    import numpy as np
+
+    from handpose.crop import crop_image
+
+    rng = np.random.default_rng(seed)
+    labelled = json.loads((STB_DIR / "boxes.json").read_text())
+    images = [cv2.imread(str(STB_DIR / name))[..., ::-1] for name in ("BB_left_0.png", "BB_right_0.png")]
+    boxes = [np.asarray(labelled[name], float) for name in ("BB_left_0.png", "BB_right_0.png")]
+    for view in ("view1", "view2"):
+        (folder / view).mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        shift, scale = rng.uniform(-12, 12, 2), rng.uniform(0.92, 1.08)
+        for view, image, box in zip(("view1", "view2"), images, boxes):
+            centre, half = (box[:2] + box[2:]) / 2 + shift, (box[2:] - box[:2]) / 2 * scale
+            crop, _ = crop_image(image, np.concatenate([centre - half, centre + half]))
+            cv2.imwrite(str(folder / view / f"{i:04d}.png"), np.ascontiguousarray(crop[:, ::-1, ::-1]))
+    return folder
 
 
 def job_spec(data: Path, pairs: Path, layout: str = "headset2-top", settings: dict | None = None,

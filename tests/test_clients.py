@@ -88,10 +88,6 @@ def test_local_input_is_refused_before_sending_with_the_clients_own_errors(tmp_p
     and still a ValueError / FileNotFoundError) with a local_* code, before any request: the
     URL here has no service, so a request would raise Unreachable instead."""
     (tmp_path / "only_view1" / "view1").mkdir(parents=True)
-    unpaired = tmp_path / "unpaired"
-    for view, name in (("view1", "a.png"), ("view2", "b.png")):
-        (unpaired / view).mkdir(parents=True)
-        (unpaired / view / name).write_bytes(LEFT.read_bytes())
     with Client("http://127.0.0.1:1", token="t") as c:
         cases = [(lambda: c.pose(tmp_path / "missing.png", RIGHT), E.LocalFileNotFound, "missing.png"),
                  (lambda: c.pose(tmp_path, RIGHT), E.LocalFileUnreadable, "is a folder"),
@@ -99,7 +95,6 @@ def test_local_input_is_refused_before_sending_with_the_clients_own_errors(tmp_p
                  (lambda: c.pose_many([Pair(LEFT, RIGHT, box2=("a", 1, 2, 3))]), E.InvalidArgument, "4 numbers"),
                  (lambda: c.adapt("rig2", pairs=tmp_path / "pairs"), E.LocalFileNotFound, "view1/ and view2/"),
                  (lambda: c.adapt("rig2", pairs=tmp_path / "only_view1"), E.NotAFolderOfPairs, "no view2/"),
-                 (lambda: c.adapt("rig2", pairs=unpaired), E.NotAFolderOfPairs, "no image name is in both"),
                  (lambda: c.adapt("rig2", dataset="d", settings="epochs=1"), E.InvalidArgument, "settings"),
                  (lambda: c.upload_bundle(tmp_path / "b.tar.gz"), E.LocalFileNotFound, "bundle archive")]
         for call, cls, text in cases:

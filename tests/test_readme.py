@@ -17,10 +17,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from service_harness import ADMIN_TOKEN, ROOT, STB, start_server
+from service_harness import ROOT, STB, start_server
+from tests.jobs_helpers import stb_pairs
 
 README = ROOT / "README.md"
 DEFAULT_BUNDLE = (ROOT / "models" / "bundles" / "DEFAULT").read_text().strip()
@@ -110,27 +110,6 @@ def assert_shown(shown, actual, path: str = "answer") -> None:
 
 
 # --------------------------------------------------------------------------- the setting
-def make_pairs(folder: Path, n: int = 16, seed: int = 0) -> Path:
-    """A folder of pairs as the README asks for (view1/NAME.png beside view2/NAME.png): n crops
-    of the STB pair around its boxes, shifted and scaled a little, mirrored to a right hand."""
-    import cv2
-
-    from handpose.crop import crop_image
-
-    rng = np.random.default_rng(seed)
-    images = [cv2.imread(str(STB / name))[..., ::-1] for name in ("BB_left_0.png", "BB_right_0.png")]
-    boxes = [np.asarray(BOXES[name], float) for name in ("BB_left_0.png", "BB_right_0.png")]
-    for view in ("view1", "view2"):
-        (folder / view).mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        shift, scale = rng.uniform(-12, 12, 2), rng.uniform(0.92, 1.08)
-        for view, image, box in zip(("view1", "view2"), images, boxes):
-            centre, half = (box[:2] + box[2:]) / 2 + shift, (box[2:] - box[:2]) / 2 * scale
-            crop, _ = crop_image(image, np.concatenate([centre - half, centre + half]))
-            cv2.imwrite(str(folder / view / f"{i:04d}.png"), np.ascontiguousarray(crop[:, ::-1, ::-1]))
-    return folder
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = start_server(tmp_path_factory.mktemp("readme") / "data", max_batch=2, cancel_deadline_s=5)
@@ -140,7 +119,7 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pairs(tmp_path_factory) -> Path:
-    return make_pairs(tmp_path_factory.mktemp("readme_pairs") / "pairs")
+    return stb_pairs(tmp_path_factory.mktemp("readme_pairs") / "pairs")
 
 
 def env_for(server) -> dict[str, str]:
