@@ -21,7 +21,7 @@ NEEDS = {"bench_precision": "a generated source set (--data data/source)",
          "bench_rotation": "../shared/data/multiview_real (or a PATH.npz)",
          "bench_real": "../shared/data/real_pairs and multiview_real",
          "bench_inference": "a generated headset set (--data data/h1)",
-         "bench_check": "a generated headset set (--data data/h2_tiny: python -m adapter.data synth --domain headset "
+         "bench_check": "a generated headset set (--data data/h2_tiny: .venv/bin/python -m adapter.data synth --domain headset "
                         "--rig rigs/headset2.json --frames 60 --out data/h2_tiny)"}
 
 
@@ -29,15 +29,24 @@ def benchmarks() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules([str(HERE)]) if m.name.startswith("bench_"))
 
 
-def describe(name: str) -> str:
-    """The module's first docstring line and its usage lines (read from the source, not imported)."""
+def summary(doc: str) -> str:
+    """A docstring's first paragraph (up to its first blank line) as one line: the whole first
+    sentence, never cut at the end of the docstring's first line."""
+    first = doc.strip().split("\n\n", 1)[0]
+    return " ".join(first.split())
+
+
+def describe(name: str, width: int = 100) -> str:
+    """The module's first paragraph (wrapped) and its usage lines, the ones that start a
+    program (read from the source, not imported)."""
     import ast
+    import textwrap
 
     doc = ast.get_docstring(ast.parse((HERE / f"{name}.py").read_text())) or ""
-    lines = doc.splitlines()
-    usage = [ln.strip() for ln in lines if ln.strip().startswith((".venv/bin/python", "python"))]
+    usage = [ln.strip() for ln in doc.splitlines() if ln.strip().startswith((".venv/bin/python", "python"))]
     need = f"\n    needs: {NEEDS[name]}" if name in NEEDS else ""
-    return f"{name}: {lines[0] if lines else ''}" + "".join(f"\n    {u}" for u in usage) + need
+    text = textwrap.fill(f"{name}: {summary(doc)}", width, subsequent_indent="  ")
+    return text + "".join(f"\n    {u}" for u in usage) + need
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,10 +62,11 @@ def main(argv: list[str] | None = None) -> int:
             if rc:
                 return rc
         return 0
-    print(__doc__.splitlines()[0].replace("`", ""))
+    print("The benchmarks (bench/), one module each; each prints a table and writes bench/results/*.json.")
     for name in names:
         print(describe(name))
-    print("run one: python -m bench.NAME [options]; the ones that need nothing more: python -m bench all")
+    print("run one: .venv/bin/python -m bench.NAME [options]; the ones that need nothing more: "
+          ".venv/bin/python -m bench all (make bench-all)")
     return 0
 
 

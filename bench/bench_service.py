@@ -1,7 +1,7 @@
 """The service through HTTP against the bare engine, in one run: p50 / p99 latency and pairs/s
 at concurrency 1, 4 and 16, and the engine's own pair latency (batch 1) and batch-16 throughput.
 
-    PYTHONPATH=. .venv/bin/python -m bench.bench_service [--seconds 8]
+    .venv/bin/python -m bench.bench_service [--seconds 8]
 
 The server is `python -m service` in its own process (a temp data dir seeded with the shipped
 bundle); the load generator runs in another process (threads with keep-alive httpx clients
