@@ -8,9 +8,8 @@ bundle to start from, the folder new bundles go into, and adapt settings. The wo
 
 1. running: holds out every 5th pair for the check, adapts the active bundle's checkpoint on
    the rest (adapter.adapt, resumable: a re-claimed interrupted job continues from
-   <work>/adapt/last.pt), recording each step's losses in the store; the job's settings over
-   service.jobs.JOB_DEFAULTS, and a batch_size the job does not set fitted to its pairs
-   (adapt's 32 at most);
+   <work>/adapt/last.pt), recording each step's losses in the store; a batch_size the job
+   does not set is adapt's 32 fitted to its pairs;
 2. exporting: writes the adapted network and its learned R as a bundle (adapter.export,
    parity-checked on the job's own pairs);
 3. checking: the label-free check (adapter.check) against the active network with R
@@ -135,7 +134,7 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
         raise JobFailed("too_few_pairs", f"{len(pairs)} usable pairs in {pairs_dir}, at least {min_pairs} needed")
     holdout_every = int(spec.get("holdout_every", J.HOLDOUT_EVERY))
     train_idx, held_idx = split_holdout(len(pairs), holdout_every)
-    settings = {**J.JOB_DEFAULTS, **spec.get("settings", {})}  # the job's own settings win
+    settings = dict(spec.get("settings", {}))
     if settings.get("limit"):  # adapt's --limit: the first N pairs of the adaptation part
         train_idx = train_idx[:settings["limit"]]
     # The intake checked the job's batch_size on its count of pairs; the pairs loaded here

@@ -2,15 +2,18 @@
 ../shared/data/real_pairs (+ multiview_real), against 3D joints triangulated from
 MediaPipe's 2D over the four calibrated cameras (adapter.data.real_pairs).
 
-    # 1. S2DHand on the real unlabeled pairs (resumable; each pair one `python -m adapter adapt`)
-    python -m bench.bench_real adapt --pairs 0-2 1-3 2-3 --epochs 3 --batch-size 16
+    # 1. S2DHand on the real unlabeled pairs (resumable; each pair one `python -m adapter adapt`),
+    #    then the runs' before / after table (bench/results/real_adapt.json)
+    .venv/bin/python -m bench.bench_real adapt --pairs 0-2 1-3 2-3 --epochs 3 --batch-size 16
+    # the adaptation's read-out loss weight, 0 (the paper's loss) against 30 (the distillation's)
+    .venv/bin/python -m bench.bench_real adapt --model real --loss-readout 0 30 --epochs 2 --batch-size 16
     # 2. the tables: shipped models, MediaPipe, and every adapted model found in runs/real
-    python -m bench.bench_real
+    .venv/bin/python -m bench.bench_real
     # distillation (issue 20, 3(c)): MediaPipe's predictions on frames 0-59 as labels, then
     # the distilled model in the tables, held-out frames 60-99 beside all 100, and S2DHand on it
-    python -m adapter distill --labels-3d fused --out runs/real/distill_fused
-    python -m bench.bench_real adapt --model distill_fused --pairs 0-3 --epochs 2
-    python -m bench.bench_real
+    .venv/bin/python -m adapter distill --labels-3d fused --out runs/real/distill_fused
+    .venv/bin/python -m bench.bench_real adapt --model distill_fused --pairs 0-3 --epochs 2
+    .venv/bin/python -m bench.bench_real
 
 CAVEAT, printed beside every table: the reference is MediaPipe's own 2D triangulated, so it
 flatters MediaPipe (its 2D errors are in the reference; its 3D is scored against a shape
@@ -80,8 +83,11 @@ def pair_folder(a: int, b: int) -> Path:
     return DATA_DIR / f"pair_{a}_{b}"
 
 
-def run_dir(model: str, a: int, b: int) -> Path:
-    return RUNS_DIR / f"{model}_{a}_{b}"
+def run_dir(model: str, a: int, b: int, loss_readout: float = 0.0) -> Path:
+    """runs/real/MODEL_A_B; with a read-out loss weight W, MODEL_readoutW_A_B (not picked up by
+    the tables, which show the adapt command's defaults)."""
+    tag = f"_readout{loss_readout:g}" if loss_readout else ""
+    return RUNS_DIR / f"{model}{tag}_{a}_{b}"
 
 
 def distilled_models() -> dict[str, Path]:
@@ -106,30 +112,94 @@ def adapted_name(model: str) -> str:
 # --------------------------------------------------------------------- adaptation
 
 
-def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_size: int) -> None:
+def adapt_pairs(pairs: list[tuple[int, int]], model: str, epochs: int, batch_size: int,
+                loss_readout: float = 0.0) -> dict[tuple[int, int], Path]:
     """Export each pair's crops (detector boxes, no label) to a folder of pairs and run
-    `python -m adapter adapt` on it, fp32, resumable (--resume); finished runs are kept."""
+    `python -m adapter adapt` on it, fp32, resumable (--resume); finished runs are kept.
+    Returns each pair's adapted.pt."""
     from adapter.data.real_pairs import RealPairDataset, export_pair_folder, load_capture
 
+    checkpoint = source_models().get(model)
+    if checkpoint is None:
+        raise SystemExit(f"no model {model!r}: one of {sorted(source_models())}")
     capture = load_capture()
+    done = {}
     for a, b in pairs:
         folder = export_pair_folder(RealPairDataset(a, b, capture=capture), pair_folder(a, b))
-        out = run_dir(model, a, b)
+        out = run_dir(model, a, b, loss_readout)
+        done[(a, b)] = out / "adapted.pt"
         if (out / "adapted.pt").is_file():
             print(f"pair {a}-{b}: {out / 'adapted.pt'} exists, kept")
             continue
-        checkpoint = source_models().get(model)
-        if checkpoint is None:
-            raise SystemExit(f"no model {model!r}: one of {sorted(source_models())}")
         cmd = [sys.executable, "-m", "adapter", "adapt", "--checkpoint", str(Path(checkpoint).relative_to(ROOT)),
                "--data", str(folder.relative_to(ROOT)), "--out", str(out.relative_to(ROOT)),
                "--epochs", str(epochs), "--batch-size", str(batch_size), "--precision", "fp32", "--resume"]
+        if loss_readout:
+            cmd += ["--loss-readout", f"{loss_readout:g}"]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}).returncode
         if rc:
             raise SystemExit(f"adaptation of pair {a}-{b} ended with {rc}; rerun to resume from {out}/last.pt")
         print(f"pair {a}-{b}: adapted in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+    return done
+
+
+def score_adaptations(model: str, runs: dict[float, dict[tuple[int, int], Path]],
+                      train_frames: tuple[int, int] = TRAIN_FRAMES, command: str = "") -> dict:
+    """The adapt command's runs against their starting model, per pair and averaged over the
+    pairs: Mono-M and Dual-M (the paper's initial R) in mm, on the held-out frames (outside
+    the distillation's `train_frames`) and on all frames; `runs` maps each read-out loss
+    weight to its pairs' adapted.pt. Prints the table; writes bench/results/real_adapt.json."""
+    from adapter.data.real_pairs import images_dir, load_capture, triangulated_reference
+
+    from bench.common import print_table
+
+    t0 = time.perf_counter()
+    machine_start = machine()
+    capture = load_capture()
+    ref = triangulated_reference(capture)
+    cams_frames, crops = capture_crops(capture, ref, images_dir())
+    pairs = sorted({ab for per in runs.values() for ab in per})
+    start = model_predictions(source_models()[model], capture, cams_frames, crops)
+    rows = []
+    for weight, per in [(None, {ab: source_models()[model] for ab in pairs})] + sorted(runs.items()):
+        for (a, b), path in sorted(per.items()):
+            pred = start if weight is None else model_predictions(
+                path, capture, {a: cams_frames[a], b: cams_frames[b]}, crops)
+            common = np.intersect1d(cams_frames[a], cams_frames[b])
+            row = {"model": model if weight is None else f"adapted, loss_readout {weight:g}",
+                   "loss_readout": weight, "pair": f"{a}-{b}"}
+            if weight is not None:
+                log = json.loads((path.parent / "log.json").read_text())
+                row.update(epochs=log["config"]["epochs"], batch_size=log["config"]["batch_size"],
+                           adapt_pairs=log["pairs"], minutes=log["adapt_seconds"] / 60.0)
+            for sub in ("held_out", "all"):
+                frames = _frames_subsets(train_frames, common)[sub]
+                r = _pair_row(_select(pred["cams"][a], frames), _select(pred["cams"][b], frames),
+                              ref.joints[a, frames], ref.joints[b, frames], capture.pair_rotation(a, b),
+                              capture.K[a], capture.K[b], None)
+                row[f"{sub}_mono_m"], row[f"{sub}_dual_m"] = r["mono_m"], r["dual_m_paper_r"]
+            rows.append(row)
+    keys = ("held_out_mono_m", "held_out_dual_m", "all_mono_m", "all_dual_m")
+    means = []
+    for name in dict.fromkeys(r["model"] for r in rows):
+        mine = [r for r in rows if r["model"] == name]
+        better = sum(r["held_out_mono_m"] < s["held_out_mono_m"] for r in mine
+                     for s in rows if s["loss_readout"] is None and s["pair"] == r["pair"])
+        means.append({"model": name, "pairs": len(mine), "better_pairs": better,
+                      **{k: float(np.mean([r[k] for r in mine])) for k in keys}})
+    print(f"\nS2DHand from {model} ({source_models()[model].relative_to(ROOT)}), mean over pairs "
+          f"{' '.join(f'{a}-{b}' for a, b in pairs)}; mm; held out: the frames outside the distillation's "
+          f"{train_frames[0]}-{train_frames[1] - 1}; better: pairs whose held-out Mono-M the adaptation lowered")
+    print_table(means, [("model", f"{'model':<28}", "<28"), ("pairs", "pairs", "d"), ("better_pairs", "better", "d"),
+                        ("held_out_mono_m", "held-out Mono-M", ".2f"), ("held_out_dual_m", "held-out Dual-M", ".2f"),
+                        ("all_mono_m", "all Mono-M", ".2f"), ("all_dual_m", "all Dual-M", ".2f")])
+    report = {"machine": machine_start, "command": command, "caveat": CAVEAT, "source_model": model,
+              "checkpoint": str(source_models()[model].relative_to(ROOT)), "train_frames": list(train_frames),
+              "mean": means, "pairs": rows, "machine_end": machine(), "seconds": time.perf_counter() - t0}
+    write_json("real_adapt.json", report)
+    return report
 
 
 # --------------------------------------------------------------------- evaluation
@@ -250,7 +320,7 @@ def fmt(x: float | None, spec: str = ".1f") -> str:
 def markdown(report: dict) -> str:
     cams = report["cameras"]
     lines = ["# Real cameras, real images: Mono-M / Dual-M on the real 4-camera capture", "",
-             "Generated by `python -m bench.bench_real` (commands at the end). All errors in mm, wrist-aligned "
+             "Generated by `.venv/bin/python -m bench.bench_real` (commands at the end). All errors in mm, wrist-aligned "
              "and scaled to the reference's 0->9 bone (handpose.metrics), the project's metric.", "",
              f"> **Caveat.** {CAVEAT}", "", "## Reference", ""]
     ref = report["reference"]
@@ -629,9 +699,9 @@ def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int 
         src = key.split("(")[-1].rstrip(")")
         by_length.setdefault((src, g["epochs"], g["batch_size"]), []).append(key.split(" ")[0])
     commands = [_distill_command(rec) for rec in distill_records.values()]
-    commands += [f"python -m bench.bench_real adapt --model {src} --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
+    commands += [f".venv/bin/python -m bench.bench_real adapt --model {src} --pairs {' '.join(keys)} --epochs {e} --batch-size {bs}"
                  for (src, e, bs), keys in sorted(by_length.items())]
-    commands += ["python -m bench.bench_real" + (f" --train-frames {train_frames[0]} {train_frames[1]}"
+    commands += [".venv/bin/python -m bench.bench_real" + (f" --train-frames {train_frames[0]} {train_frames[1]}"
                                                  if tuple(train_frames) != TRAIN_FRAMES else "")
                  + (f" --synthetic-limit {synth_limit}" if synth_limit != 400 else "")]
     report = {"machine": machine_start, "caveat": CAVEAT, "distill_caveat": DISTILL_CAVEAT, "reference": ref.summary(),
@@ -662,7 +732,7 @@ def _distill_command(rec: dict) -> str:
     from adapter.distill import DistillConfig
 
     default = json.loads(json.dumps(asdict(DistillConfig())))
-    parts = ["python -m adapter distill"]
+    parts = [".venv/bin/python -m adapter distill"]
     for k, v in rec["config"].items():
         if k == "augmentation":
             for ak, av in v.items():
@@ -681,17 +751,23 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd")
     ad = sub.add_parser("adapt", help="S2DHand on the real unlabeled pairs, resumable")
     ad.add_argument("--pairs", nargs="+", type=parse_pair, default=list(PAIRS))
-    ad.add_argument("--model", default="cross", help="cross, indomain or a distillation under runs/real "
+    ad.add_argument("--model", default="cross", help="real (the shipped model, what a job adapts), cross, indomain or a distillation under runs/real "
                     "(distill_*)")
     ad.add_argument("--epochs", type=int, default=3)
     ad.add_argument("--batch-size", type=int, default=16)
+    ad.add_argument("--loss-readout", type=float, nargs="+", default=[0.0],
+                    help="adapt's read-out loss weight(s); each one its own runs, compared in one table")
     p.add_argument("--train-frames", type=int, nargs=2, default=list(TRAIN_FRAMES),
                    help="the distillations' training block [first, end); the other frames are the held-out ones")
     p.add_argument("--synthetic-limit", type=int, default=400,
                    help="crops of each synthetic test split scored per model (0: none)")
     a = p.parse_args(argv)
     if a.cmd == "adapt":
-        adapt_pairs(a.pairs, a.model, a.epochs, a.batch_size)
+        runs = {w: adapt_pairs(a.pairs, a.model, a.epochs, a.batch_size, w) for w in a.loss_readout}
+        command = (".venv/bin/python -m bench.bench_real adapt --model " + a.model + " --pairs "
+                   + " ".join(f"{x}-{y}" for x, y in a.pairs) + " --loss-readout "
+                   + " ".join(f"{w:g}" for w in a.loss_readout) + f" --epochs {a.epochs} --batch-size {a.batch_size}")
+        score_adaptations(a.model, runs, tuple(a.train_frames), command)
         return 0
     return evaluate_all(tuple(a.train_frames), a.synthetic_limit)
 

@@ -427,12 +427,10 @@ SETTINGS = {
     "weight_3d": lambda v: v in ("teacher", "peak", "label"), "precision": lambda v: v in ("fp32", "bf16", "auto"),
     "bf16": lambda v: isinstance(v, bool),  # the old form of precision (true: bf16, false: fp32)
     "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
+    # 0 by default, the paper's loss: 30 (the shipped model's distillation weight) measured no
+    # better for adaptation on real pairs (bench/results/real_adapt.json, docs/jobs.md)
     "loss_readout": _num(0.0, 1000.0),
 }
-# What a job gets where its settings are silent and the `adapt` command's default is not the
-# right one for a job (the worker applies them; a job's own settings win):
-# loss_readout: MEASURED_BELOW (bench/results/real_adapt.json; docs/jobs.md).
-JOB_DEFAULTS: dict[str, Any] = {}
 HOLDOUT_EVERY = 5  # the worker holds out every 5th pair for the check (adapter.check.split_holdout)
 
 
