@@ -427,8 +427,8 @@ SETTINGS = {
     "weight_3d": lambda v: v in ("teacher", "peak", "label"), "precision": lambda v: v in ("fp32", "bf16", "auto"),
     "bf16": lambda v: isinstance(v, bool),  # the old form of precision (true: bf16, false: fp32)
     "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
-    # 0 by default, the paper's loss: 30 (the shipped model's distillation weight) measured no
-    # better for adaptation on real pairs (bench/results/real_adapt.json, docs/jobs.md)
+    # 0 by default, the paper's loss: 30 (the shipped model's distillation weight) adapted
+    # worse on 5 of 6 real pairs (bench/results/real_adapt.json, docs/jobs.md)
     "loss_readout": _num(0.0, 1000.0),
 }
 HOLDOUT_EVERY = 5  # the worker holds out every 5th pair for the check (adapter.check.split_holdout)
