@@ -163,6 +163,7 @@ JOB_SETTINGS = {
         "scale": {"enum": ["rms", "lsq", "bone"]}, "weight_3d": {"enum": ["teacher", "peak", "label"]},
         "precision": {"enum": ["fp32", "bf16", "auto"]}, "bf16": {"type": "boolean"},
         "seed": _INT(0), "save_every": _INT(0), "teacher_momentum": _FRACTION, "rotation_momentum": _FRACTION,
+        "loss_readout": {"type": "number", "minimum": 0, "maximum": 1000},
     },
 }
 # The pairs archive's media types: a .tar (any compression: a .tar.gz is taken too) or a .zip.
