@@ -7,56 +7,31 @@ the STB answer is saved to docs/viewer.png. Skipped, with the reason, without Ch
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
-import time
 
 import pytest
 
 from clients import Client
+from tests.browser import chromium, needs_chromium, wait_for
 from service_harness import ADMIN_TOKEN, ROOT, STB
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-DRIVER = shutil.which("chromedriver")
 # The committed screenshot is rewritten only on request (S2DHAND_UPDATE_SCREENSHOT=1), so a
 # test run leaves the work tree as it found it.
 SCREENSHOT = ROOT / "docs" / "viewer.png"
 # The viewer's joint colours (viewer.js): wrist, then thumb .. little.
 PALETTE = {(0, 0, 0), (0xE6, 0x19, 0x4B), (0xF5, 0x82, 0x31), (0x3C, 0xB4, 0x4B), (0x43, 0x63, 0xD8), (0x91, 0x1E, 0xB4)}
 
-pytestmark = pytest.mark.skipif(CHROMIUM is None or DRIVER is None,
-                                reason="needs chromium and chromedriver (apt-get install chromium chromium-driver)")
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
 def browser():
-    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (pip install selenium)")
-    from selenium.webdriver.chrome.service import Service
-
-    profile = tempfile.mkdtemp(prefix="viewer-chromium-")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage",
-                "--window-size=1400,900", f"--user-data-dir={profile}"):
-        opts.add_argument(arg)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
-    driver.set_page_load_timeout(60)
-    yield driver
-    driver.quit()
-    shutil.rmtree(profile, ignore_errors=True)
+    with chromium(console_log=True) as driver:
+        yield driver
 
 
 def _wait(driver, script: str, timeout_s: float = 120.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = driver.execute_script(script)
-        if value:
-            return value
-        time.sleep(0.1)
-    status = driver.execute_script("return document.getElementById('status').textContent")
-    raise AssertionError(f"timed out waiting for: {script}; status: {status}")
+    return wait_for(driver, script, timeout_s,
+                    lambda d: "status: " + d.execute_script("return document.getElementById('status').textContent"))
 
 
 def _wait_posed(driver) -> None:

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from tests.drift import ImageDrift, exact_drift, float_drift, image_drift
 

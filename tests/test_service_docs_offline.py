@@ -7,51 +7,26 @@ Skipped, with the reason, without Chromium."""
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-import time
-
 import pytest
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-DRIVER = shutil.which("chromedriver")
+from tests.browser import chromium, needs_chromium, wait_for
+
 CDN = "https://cdn.jsdelivr.net/npm/swagger-ui-dist@5/swagger-ui-bundle.js"
 
-pytestmark = pytest.mark.skipif(CHROMIUM is None or DRIVER is None,
-                                reason="needs chromium and chromedriver (apt-get install chromium chromium-driver)")
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
 def offline_browser():
-    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (pip install selenium)")
-    from selenium.webdriver.chrome.service import Service
-
-    profile = tempfile.mkdtemp(prefix="docs-chromium-")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage",
-                "--window-size=1400,900", f"--user-data-dir={profile}",
-                # The network off: loopback is direct (Chromium never proxies it), everything
-                # else goes to port 9 (discard, nothing listens), and no name resolves.
-                "--proxy-server=http://127.0.0.1:9", "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"):
-        opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
-    driver.set_page_load_timeout(60)
-    driver.set_script_timeout(30)
-    yield driver
-    driver.quit()
-    shutil.rmtree(profile, ignore_errors=True)
+    # The network off: loopback is direct (Chromium never proxies it), everything else goes to
+    # port 9 (discard, nothing listens), and no name resolves.
+    with chromium("--proxy-server=http://127.0.0.1:9", "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1") as driver:
+        driver.set_script_timeout(30)
+        yield driver
 
 
 def _wait(driver, script: str, timeout_s: float = 60.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = driver.execute_script(script)
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for: {script}; page: {driver.page_source[:2000]}")
+    return wait_for(driver, script, timeout_s, lambda d: f"page: {d.page_source[:2000]}")
 
 
 def _operations(server) -> set[tuple[str, str]]:
