@@ -412,7 +412,13 @@ def _pid_alive(pid: int) -> bool:
 # The `adapt` command's options a job may set, with their checks (the service validates a
 # request with these before anything is stored; the worker passes them to AdaptConfig).
 def _int(lo: int):
-    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo
+    # JSON Schema's "integer" (the schema's JOB_SETTINGS) takes 32.0 as well as 32, so the
+    # intake does too; validate_settings stores it as the int.
+    def check(v: Any) -> bool:
+        return (isinstance(v, int) or (isinstance(v, float) and v.is_integer())) and not isinstance(v, bool) and v >= lo
+
+    check.integer = True  # type: ignore[attr-defined]
+    return check
 
 
 def _num(lo: float, hi: float = float("inf"), open_lo: bool = False):
@@ -478,4 +484,4 @@ def validate_settings(settings: Any) -> dict[str, Any]:
             continue
         if not SETTINGS[key](value):
             raise SettingsError(f"setting {key!r} has a bad value {value!r}", "settings")
-    return dict(settings)
+    return {k: int(v) if getattr(SETTINGS[k], "integer", False) else v for k, v in settings.items()}
