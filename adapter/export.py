@@ -48,7 +48,7 @@ from adapter.detnet import DetNet
 from adapter.presence import PresenceCrops, default_presence_crops, measure_presence
 from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
                              BundleError, Manifest, rotation_fields, utc_now, valid_bundle_id,
-                             verify_bundle, write_json_atomic)
+                             json_safe, verify_bundle, write_json_atomic)
 from handpose.crop import HEATMAP_SIZE, INPUT_SIZE, NORMALISATION
 from handpose.pose import MIRROR, effective_rotation
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM, JOINT_NAMES, REFERENCE_BONE
@@ -511,17 +511,6 @@ def input_spec() -> dict:
             "reference_bone": list(REFERENCE_BONE), "frame": "the crop the network saw (mirrored pairs mirrored)"}
 
 
-def _json_safe(value: Any) -> Any:
-    """NaN / inf -> None, recursively (the manifest is strict JSON)."""
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
 def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_crops: ParityCrops | None = None,
                  calibration: ParityCrops | None = None, bundle_id: str | None = None, force: bool = False,
                  intrinsics: dict | None = None, max_int8_change_mm: float = 5.0,
@@ -581,7 +570,7 @@ def write_bundle(src: Source, out_dir: Path, precision: str = "fp32", parity_cro
                             rotation=r, rotation_quaternion=q, reference_bone_mm=src.bone_mm, intrinsics=intrinsics,
                             input=input_spec(), joint_names=list(JOINT_NAMES), trunk=trunk, precision=precision,
                             inputs=list(INPUTS), outputs=list(OUTPUTS), provenance=prov, parity=parity,
-                            hand_presence=_json_safe(presence.to_manifest()),
+                            hand_presence=json_safe(presence.to_manifest()),
                             files={MODEL_FILE: file_sha256(tmp / MODEL_FILE), CHECKPOINT_FILE: file_sha256(ckpt)})
         write_json_atomic(tmp / MANIFEST, manifest.to_dict())
         verify_bundle(tmp)

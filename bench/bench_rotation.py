@@ -27,6 +27,7 @@ import numpy as np
 
 from adapter.paths import shared_dir
 from bench.common import machine, print_table, write_json
+from handpose.bundle import json_safe
 from handpose.geometry import rotation_angle
 from handpose.rotation import estimate_rotation, uncertainty
 from handpose.rotation.averaging import average_rotations
@@ -48,17 +49,6 @@ def _pair_inputs(data: np.lib.npyio.NpzFile, a: int, b: int) -> dict:
     return dict(j1=data[f"{key}_world_1"].astype(np.float64), j2=data[f"{key}_world_2"].astype(np.float64),
                 uv1=uv[a, frames], uv2=uv[b, frames], K1=data["K"][a], K2=data["K"][b],
                 frames=frames, R_true=data[f"{key}_R"])
-
-
-def _finite(x: object) -> object:
-    """NaN/inf -> None, recursively, so the JSON stays standard."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def _consistency(rows: list[dict], records: list[dict]) -> dict:
@@ -176,7 +166,7 @@ def main() -> None:
           f"{np.median([r['averaged'] for r in rows]):.2f} deg, inconsistent pairs {list(avg.inconsistent)}")
     best = min(medians, key=medians.get)
     print(f"best estimate: {best}, median {medians[best]:.2f} deg over {len(rows)} pairs")
-    write_json("rotation_real.json", _finite({
+    write_json("rotation_real.json", json_safe({
         "machine": machine(), "data": str(path), "command": "python -m bench.bench_rotation",
         "settings": {"threshold_px": args.threshold_px, "scale_px": args.scale_px},
         "estimates": {

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 from adapter.data.rig import load_rig  # noqa: E402  (numpy only)
 from bench.common import machine, print_table, write_json  # noqa: E402
+from handpose.bundle import json_safe  # noqa: E402
 from handpose.geometry import rotation_angle  # noqa: E402
 from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
 from handpose.rotation.synthetic import (SyntheticPair, generator_cameras, headset_camera,  # noqa: E402
@@ -70,17 +71,6 @@ def _meeting_point(a, b) -> np.ndarray:
     """Between the points HEADSET_DEPTH along each camera's optical axis (headset mm)."""
     pts = [-c.R.T @ c.t + HEADSET_DEPTH * c.R[2] for c in (a, b)]
     return 0.5 * (pts[0] + pts[1])
-
-
-def _finite(x: object) -> object:
-    """NaN/inf -> None, recursively, so the JSON stays standard."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def _bin(angle: float) -> int:
@@ -208,7 +198,7 @@ def main() -> None:
               f"(coverage {cal['coverage']:.1%}, median predicted {cal['median_predicted_wide_deg']:.2f} deg wide, "
               f"{cal['median_predicted_narrow_deg']:.2f} deg narrow); "
               f"coverage by frames and angle: {cal['coverage_by']}")
-        write_json("rotation_calibration.json", _finite({"machine": machine(), "seed": seed,
+        write_json("rotation_calibration.json", json_safe({"machine": machine(), "seed": seed,
                                                  "command": "python -m bench.bench_rotation_sweep --calibrate",
                                                  "constants_in_use": _constants(), "fit": cal, "pairs": rows}))
         return
@@ -287,7 +277,7 @@ def _report(rows: list[dict], variants: dict[str, list[dict]], wall: float, seed
     print_table(vt, [("variant", "variant", ""), ("pairs", "pairs", "d"), ("epi", "2D epipol", ".2f"),
                      ("epi_failed", "2D failed", "d"), ("comb", "combined", ".2f"), ("comb_p90", "comb p90", ".2f"),
                      ("cov", "coverage", ".0%"), ("sec", "s/estimate", ".2f")])
-    write_json("rotation_sweep.json", _finite({
+    write_json("rotation_sweep.json", json_safe({
         "machine": machine(), "seed": seed, "pairs_per_cell": per_cell,
         "command": f"python -m bench.bench_rotation_sweep --pairs {per_cell} --seed {seed}",
         "note": "other work shared this 2-core machine; seconds are indicative only",

@@ -242,6 +242,18 @@ def manifest_sha256(bundle_dir: str | Path) -> str:
     return file_sha256(path)
 
 
+def json_safe(value: Any) -> Any:
+    """NaN / inf -> None, recursively through dicts, lists and tuples, so the JSON written is
+    standard (strict parsers, the manifest's readers, refuse NaN)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON to a temporary name beside `path`, then rename (never a half file)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
