@@ -70,8 +70,9 @@ def read_file(path: str | os.PathLike, what: str = "file") -> bytes:
         raise LocalFileUnreadable(f"{p}: cannot read this {what} ({exc.strerror or exc})", str(p)) from None
 
 
-def _read(image: ImageLike) -> bytes:
-    return bytes(image) if isinstance(image, (bytes, bytearray)) else read_file(image, "image file")
+def _read(data: ImageLike, what: str = "image file") -> bytes:
+    """Bytes as given, or a local file's (read_file's errors naming `what` it was meant to be)."""
+    return bytes(data) if isinstance(data, (bytes, bytearray)) else read_file(data, what)
 
 
 def _box_values(box: Sequence[float]) -> list[float]:
@@ -172,7 +173,7 @@ class _Api:
         return _Call("GET", f"/v1/bundles/{bundle_id}/archive", parse)
 
     def _upload_bundle(self, archive: str | os.PathLike | bytes, activate: bool = False) -> _Call:
-        content = bytes(archive) if isinstance(archive, (bytes, bytearray)) else read_file(archive, "bundle archive")
+        content = _read(archive, "bundle archive")
         return _Call("POST", "/v1/bundles", _json(M.BundleInfo), admin=True,
                      kwargs={"content": content, "params": {"activate": str(bool(activate)).lower()},
                              "headers": {"Content-Type": "application/gzip"}})
