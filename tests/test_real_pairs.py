@@ -173,19 +173,19 @@ def test_reference_on_the_capture_reprojects_within_pixels():
     assert world.shape == (len(frames), 21, 3) and np.allclose(world[:, 0], 0.0)
 
 
-def test_bench_pair_row_scores_a_perfect_prediction_zero():
-    """bench_real's per-pair figures on the synthetic cameras: the reference itself, as a
-    prediction, has no error and its rotations come back (checks the R conventions)."""
-    from bench.bench_real import _camera_row, _pair_row
+def test_real_eval_pair_row_scores_a_perfect_prediction_zero():
+    """adapter.real_eval's per-pair figures on the synthetic cameras: the reference itself, as
+    a prediction, has no error and its rotations come back (checks the R conventions)."""
+    from adapter.real_eval.rows import camera_row, pair_row
 
     cap, _, _ = _synthetic_capture(np.random.default_rng(3), frames=30)
     ref = rp.triangulated_reference(cap)
     a, b = 0, 2
     preds = {c: {"joints": ref.joints[c] - ref.joints[c][:, :1], "conf": None, "uv": cap.uv[c]} for c in (a, b)}
-    row = _pair_row(preds[a], preds[b], ref.joints[a], ref.joints[b], cap.pair_rotation(a, b),
+    row = pair_row(preds[a], preds[b], ref.joints[a], ref.joints[b], cap.pair_rotation(a, b),
                     cap.K[a], cap.K[b], r_learned=cap.pair_rotation(a, b))
     for k in ("mono_m", "dual_m_paper_r", "dual_m_estimated_r", "dual_m_calibrated_r", "dual_m_learned_r"):
         assert row[k] == pytest.approx(0.0, abs=1e-6), k
     assert row["r_paper_error_deg"] < 1e-4 and row["r_estimated_error_deg"] < 0.1
-    cam = _camera_row(preds[a], ref.joints[a], cap.K[a])
+    cam = camera_row(preds[a], ref.joints[a], cap.K[a])
     assert cam["mono"] == pytest.approx(0.0, abs=1e-6) and cam["px_2d_median"] < 1e-6
