@@ -1,5 +1,5 @@
 """The lever study's parts: the orientation / articulation split, the true-cell read-out, the
-pooled-features probe (docs/results/diagnostics/levers.py)."""
+pooled-features probe (diagnostics.levers)."""
 
 import numpy as np
 import pytest

@@ -277,22 +277,17 @@ def test_a_step_with_a_non_finite_gradient_is_skipped_not_taken(tiny_sets, tiny_
 
 @pytest.mark.slow
 def test_the_in_domain_diagnosis_changes_settings_not_code(tiny_sets, tiny_model, tmp_path):
-    """docs/results/diagnostics/in_domain_cell.py is a thin caller of adapt: the true R as R0,
+    """diagnostics.in_domain_cell is a thin caller of adapt: the true R as R0,
     oracle labels, frozen BatchNorm, one loss term, no bone normalisation, all through
     adapt's settings and injection points, and the adapter's functions stay its own."""
-    import importlib.util
-
     import torch
 
     import adapter.adapt as A
     import adapter.loss as L
     from adapter.checkpoint import load_checkpoint
     from adapter.evaluate import predict_split, true_rotation
+    from diagnostics import in_domain_cell as cell
 
-    path = Path(__file__).resolve().parent.parent / "docs" / "results" / "diagnostics" / "in_domain_cell.py"
-    spec = importlib.util.spec_from_file_location("in_domain_cell", path)
-    cell = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cell)
     before = (A.s2dhand.pseudo_labels, L.location_targets, L.WEIGHTS, torch.nn.BatchNorm2d.train)
     cams = ["top_left", "bottom_left"]
     args = ["--checkpoint", str(tiny_model), "--data", str(tiny_sets / "h1"), "--cams", *cams, "--oracle-r0",

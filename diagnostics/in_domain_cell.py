@@ -1,13 +1,13 @@
 """Diagnostics, not product paths: one reduced-size in-domain cell (1 epoch, the first 600
 adapt pairs, N = 1000) with one thing changed, to find what makes in-domain adaptation worse.
 
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --oracle-r0     # R0 = the rig's true R
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --lr 5e-5       # a tenth of the paper's lr
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --frozen-bn     # BatchNorm statistics kept
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --only heatmap  # one loss term (heatmap | 3d)
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --no-bone-norm  # L* in the teacher's own scale
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --weight-3d peak  # D*/L* weights (target_weights)
-    .venv/bin/python docs/results/diagnostics/in_domain_cell.py --oracle-fraction 0.5  # labels half way to the truth
+    .venv/bin/python -m diagnostics.in_domain_cell --oracle-r0     # R0 = the rig's true R
+    .venv/bin/python -m diagnostics.in_domain_cell --lr 5e-5       # a tenth of the paper's lr
+    .venv/bin/python -m diagnostics.in_domain_cell --frozen-bn     # BatchNorm statistics kept
+    .venv/bin/python -m diagnostics.in_domain_cell --only heatmap  # one loss term (heatmap | 3d)
+    .venv/bin/python -m diagnostics.in_domain_cell --no-bone-norm  # L* in the teacher's own scale
+    .venv/bin/python -m diagnostics.in_domain_cell --weight-3d peak  # D*/L* weights (target_weights)
+    .venv/bin/python -m diagnostics.in_domain_cell --oracle-fraction 0.5  # labels half way to the truth
 
 Writes docs/results/diagnostics/<name>.json (baseline and adapted figures of the pair).
 A thin caller of `adapter.adapt.adapt`: each change is one of its settings (AdaptConfig:

@@ -3,7 +3,7 @@ initial R error and the median orientation error on the headset test splits, aga
 fine-tuning samples, read from the rows crop_ray.py wrote (docs/results/crop_ray.json;
 no model is run here).
 
-    .venv/bin/python docs/results/diagnostics/ray_curves.py \
+    .venv/bin/python -m diagnostics.ray_curves \
         --curve in "in:0" "in, ray-trained:6400" "in, ray-trained + 300 steps:16000" "in, ray-trained + 500 steps:22400" \
         --curve "in, camera targets (control)" "in:0" "in, camera-trained (control):6400" \
         --curve cross "cross:0" "cross, ray-trained:6400" "cross, ray-trained + 400 steps:19200"
@@ -17,7 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[3]
+from adapter.paths import REPO_ROOT as ROOT
+
 METRICS = (("mono_m", "Mono-M (mm)"), ("dual_m", "Dual-M (mm)"), ("r_error_deg", "initial R error (°)"),
            ("orientation_median_deg", "orientation median (°)"))
 
@@ -51,7 +52,7 @@ def main() -> int:
     data = curves(json.loads(a.results.read_text())["results"], {c[0]: c[1:] for c in a.curve})
 
     lines = ["# Ray-frame fine-tuning: learning curves", "",
-             "Written by `docs/results/diagnostics/ray_curves.py` from the rows of [crop_ray.md](crop_ray.md) "
+             "Written by `python -m diagnostics.ray_curves` from the rows of [crop_ray.md](crop_ray.md) "
              "(every figure read in the ray frame; headset test splits, h1 / h2).", "",
              "| curve | model | fine-tuning samples | " + " | ".join(t for _, t in METRICS) + " |",
              "| --- | --- | --- | " + " | ".join("---" for _ in METRICS) + " |"]

@@ -1,8 +1,8 @@
 """Diagnostic, not a product path: how DetNet's joints are read from its maps, and how the two
 views are fused, measured on every data set there is, with no training.
 
-    .venv/bin/python docs/results/diagnostics/readout.py            # writes docs/results/readout.{json,md}
-    .venv/bin/python docs/results/diagnostics/readout.py --models "previous default=runs/real/distill_fused_rehearsal/detnet_light.pt" \
+    .venv/bin/python -m diagnostics.readout            # writes docs/results/readout.{json,md}
+    .venv/bin/python -m diagnostics.readout --models "previous default=runs/real/distill_fused_rehearsal/detnet_light.pt" \
         "shipped real=models/pretrained/detnet_light_real.pt" "synthetic cross=models/pretrained/detnet_light.pt" \
         "synthetic in-domain=models/pretrained/detnet_light_indomain.pt"
 
@@ -27,29 +27,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[3]
-sys.path.insert(0, str(ROOT))
-
-from adapter.checkpoint import load_checkpoint  # noqa: E402
-from adapter.detnet import read_joints, read_local, read_weighted  # noqa: E402
-from handpose.crop import normalise_image  # noqa: E402
-from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align  # noqa: E402
-from handpose.metrics import dual_m, joint_errors, mono_m  # noqa: E402
-from handpose.pose import to_millimetres, unmirror_joints  # noqa: E402
+from adapter.checkpoint import load_checkpoint
+from adapter.detnet import read_joints, read_local, read_weighted
+from adapter.paths import REPO_ROOT as ROOT
+from adapter.real_eval.capture import PAIRS
+from handpose.crop import normalise_image
+from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
+from handpose.metrics import dual_m, joint_errors, mono_m
+from handpose.pose import to_millimetres, unmirror_joints
 
 READOUTS = ("argmax", "local1", "local2", "local3", "weighted")
 FUSIONS = ("average", "linear", "softmax", "pick")
 MODELS = {"shipped real (distilled)": "models/pretrained/detnet_light_real.pt",
           "synthetic cross": "models/pretrained/detnet_light.pt",
           "synthetic in-domain": "models/pretrained/detnet_light_indomain.pt"}
-PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 HELD_OUT = (60, 100)
 OUT_JSON = ROOT / "docs" / "results" / "readout.json"
 OUT_MD = ROOT / "docs" / "results" / "readout.md"
@@ -111,14 +107,13 @@ def mean_rows(rows: list[dict]) -> dict:
 
 
 def real_capture(models: dict) -> dict:
-    from adapter.data.real_pairs import available_frames, crop_frame, images_dir, load_capture, \
-        triangulated_reference
+    """Every read-out and fusion of each model on the capture's crops (adapter.real_eval's
+    capture set), mean of the 6 pairs, on all frames and on the held-out ones."""
+    from adapter.real_eval.capture import load_capture_set
 
-    capture = load_capture()
-    ref = triangulated_reference(capture)
-    root = images_dir()
-    frames = {c: np.array([f for f in available_frames(capture, root, c) if ref.valid[f]]) for c in range(4)}
-    crops = {c: np.stack([crop_frame(capture, root, c, int(f))[0] for f in fr]) for c, fr in frames.items()}
+    _, _, s = load_capture_set()
+    frames = s.frames
+    crops = {c: images for c, (images, _) in s.crops.items()}
     result = {}
     for name, (model, bone) in models.items():
         preds = {c: read_all(model, crops[c], False, bone) for c in crops}
@@ -129,7 +124,8 @@ def real_capture(models: dict) -> dict:
                 ia, ib = np.searchsorted(frames[a], fr), np.searchsorted(frames[b], fr)
                 v1 = {rd: {k: v[ia] for k, v in d.items()} for rd, d in preds[a].items()}
                 v2 = {rd: {k: v[ib] for k, v in d.items()} for rd, d in preds[b].items()}
-                per[part].append(pair_scores(v1, v2, ref.joints[a, fr], ref.joints[b, fr], capture.pair_rotation(a, b)))
+                per[part].append(pair_scores(v1, v2, s.reference_at(a, fr), s.reference_at(b, fr),
+                                              s.pair_rotations[(a, b)]))
         result[name] = {part: mean_rows(rows) for part, rows in per.items()}
         print(f"real capture: {name} done", flush=True)
     return result
@@ -171,7 +167,7 @@ def synthetic(models: dict, limit: int) -> dict:
 
 def markdown(report: dict) -> str:
     lines = ["# Read-out and fusion, measured without training", "",
-             "Written by `docs/results/diagnostics/readout.py` (its docstring says what each column is). "
+             "Written by `python -m diagnostics.readout` (its docstring says what each column is). "
              f"CPU {report['machine']['cpu']}, {report['machine']['cores']} cores, load {report['machine']['load_1min']} at the start, "
              f"{report['seconds']:.0f} s.", ""]
 

@@ -8,7 +8,7 @@ device that knows its intrinsics can do. No training; models trained with
 `pretrain --label-frame ray` are scored the same way (their "as they come" row is then the
 wrong reading, kept for symmetry).
 
-    .venv/bin/python docs/results/diagnostics/crop_ray.py \
+    .venv/bin/python -m diagnostics.crop_ray \
         --models cross=models/pretrained/detnet_light.pt in=models/pretrained/detnet_light_indomain.pt \
                  real=models/pretrained/detnet_light_real.pt
 
@@ -16,7 +16,7 @@ Synthetic: the headset test splits (data/h1, data/h2; every crop), per crop the 
 Mono (mean joint error, root-relative, scale-aligned), the hand's orientation error
 (handpose.metrics.orientation_split) and per pair Mono-M, Dual-M and the error of the paper's
 3D-only initial R (adapter.evaluate). Real: the capture of ../shared/data/multiview_real
-(bench.bench_real's crops, reference and held-out frames 60-99) where it is present.
+(adapter.real_eval's capture set: its crops, reference and held-out frames 60-99) where it is present.
 Writes docs/results/crop_ray.json and crop_ray.md.
 """
 
@@ -25,15 +25,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[3]
-sys.path.insert(0, str(ROOT))  # bench/ is not an installed package
+from adapter.paths import REPO_ROOT as ROOT
+
 OUT = ROOT / "docs" / "results" / "crop_ray"
 BINS = ((0, 20), (20, 30), (30, 40), (40, 90))
 
@@ -90,10 +89,10 @@ def synthetic(model, root: Path) -> dict:
 
 
 def load_real() -> dict | None:
-    """The real capture once for every model: its reference, bench.bench_real's crops and
-    each crop's ray rotation ({c: (F_c, 3, 3)}); None where the capture is not here."""
+    """The real capture once for every model: its RealSet (adapter.real_eval.capture: crops,
+    reference) and each crop's ray rotation ({c: (F_c, 3, 3)}); None where the capture is not here."""
     from adapter.data.real_pairs import images_dir, load_capture, triangulated_reference
-    from bench.bench_real import capture_crops
+    from adapter.real_eval.capture import capture_set
     from handpose.crop import INPUT_SIZE, apply_affine, crop_ray_rotation, invert_affine
 
     try:
@@ -103,24 +102,26 @@ def load_real() -> dict | None:
         print(f"real capture skipped: {e}")
         return None
     ref = triangulated_reference(capture)
-    cams_frames, crops = capture_crops(capture, ref, root)
+    s = capture_set(capture, ref, root)
+    crops = s.crops
     corners = np.array([[-0.5, -0.5], [INPUT_SIZE - 0.5, INPUT_SIZE - 0.5]])
     rotations = {}
     for c, (_, affines) in crops.items():
         boxes = np.stack([apply_affine(invert_affine(a), corners).reshape(4) for a in affines])
         rotations[c] = crop_ray_rotation(np.broadcast_to(capture.K[c], (len(boxes), 3, 3)), boxes)
-    return {"capture": capture, "ref": ref, "cams_frames": cams_frames, "crops": crops, "rotations": rotations}
+    return {"capture": capture, "ref": ref, "set": s, "rotations": rotations}
 
 
 def real(path: Path, data: dict) -> dict:
     """Both readings of one checkpoint on the real capture's held-out frames (`load_real`)."""
-    from bench.bench_real import PAIRS, TRAIN_FRAMES, model_predictions
+    from adapter.real_eval.capture import PAIRS, TRAIN_FRAMES
+    from adapter.real_eval.predict import model_predictions
     from handpose.crop import ray_to_camera
     from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
     from handpose.metrics import dual_m, mono_m
 
-    capture, ref, cams_frames = data["capture"], data["ref"], data["cams_frames"]
-    preds = model_predictions(path, capture, cams_frames, data["crops"])["cams"]
+    capture, ref, cams_frames = data["capture"], data["ref"], data["set"].frames
+    preds = model_predictions(path, data["set"])["cams"]
     views = {}
     for c, frames in cams_frames.items():
         keep = frames >= TRAIN_FRAMES[1]  # held out of the distillation
@@ -148,7 +149,7 @@ def real(path: Path, data: dict) -> dict:
 
 def markdown(record: dict) -> str:
     lines = ["# The crop's ray: scoring the same predictions in the camera frame and in the ray frame", "",
-             "Written by `docs/results/diagnostics/crop_ray.py` (its docstring: the command and what it does).",
+             "Written by `python -m diagnostics.crop_ray` (its docstring: the command and what it does).",
              "Machine: {cpu}, {cores} cores, load {load_1min} at the start, {date}; ".format(**record["machine"])
              + f"{record['seconds']:.0f} s (with other work on the cores).", "",
              "Each model's joints scored as they come (camera) and rotated from the crop's ray frame to "

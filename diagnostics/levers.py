@@ -3,9 +3,9 @@ fine-tuning of the same start (the shipped source model) on the same source crop
 batch order and augmentation draws, with one thing changed; at a few points of its learning
 curve it is scored on fixed subsets of the source and headset test splits.
 
-    .venv/bin/python docs/results/diagnostics/levers.py                  # every lever, resumable
-    .venv/bin/python docs/results/diagnostics/levers.py --levers baseline probe
-    .venv/bin/python docs/results/diagnostics/levers.py --report         # the tables and the plot only
+    .venv/bin/python -m diagnostics.levers                  # every lever, resumable
+    .venv/bin/python -m diagnostics.levers --levers baseline probe
+    .venv/bin/python -m diagnostics.levers --report         # the tables and the plot only
 
 Levers: `baseline` (the shipped recipe), `location_x3` (location-loss weight 30, not 10),
 `heatmap_x3` (heatmap-loss weight 300, not 100),

@@ -6,9 +6,9 @@ the cosine between the two views' 21x3 error vectors (0: independent, 1: the sam
 how much of the error the plain average of the two views removes (about 29 % for independent
 errors of equal size, 1 - 1/sqrt(2); 0 for identical ones). Ground truth is read for scoring.
 
-    .venv/bin/python docs/results/diagnostics/view_error_correlation.py \
+    .venv/bin/python -m diagnostics.view_error_correlation \
         --models in=models/pretrained/detnet_light_indomain.pt ray=models/pretrained/detnet_light_indomain_ray.pt
-    .venv/bin/python docs/results/diagnostics/view_error_correlation.py --frame ray \
+    .venv/bin/python -m diagnostics.view_error_correlation --frame ray \
         --models "in, ray-read"=models/pretrained/detnet_light_indomain.pt
 
 Writes docs/results/diagnostics/view_error_correlation.json (rows accumulate by name).
