@@ -3,7 +3,7 @@
     .venv/bin/python -m bench.bench_rotation_sweep [--pairs 4] [--seed 0] [--calibrate]
 
 Every estimate of `handpose.rotation.estimate_rotation` (frame times given, as on the real
-capture) on synthetic pairs from `handpose.rotation.synthetic`: realistic predictions (about
+capture) on synthetic pairs from `bench.synthetic_pairs`: realistic predictions (about
 7 px 2D error with a per-view bias, 3D hands tilted 15-35 deg per view, outlier frames,
 wrong-hand detections, view 2 up to half a frame late), on
 - generator-like cameras (640x480, 40-90 deg field of view), sweeping the co-visible frames
@@ -33,11 +33,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 from adapter.data.rig import load_rig  # noqa: E402  (numpy only)
 from bench.common import machine, print_table, write_json  # noqa: E402
+from bench.synthetic_pairs import SyntheticPair, generator_cameras, headset_camera, synthetic_pair  # noqa: E402
 from handpose.bundle import json_safe  # noqa: E402
 from handpose.geometry import rotation_angle  # noqa: E402
 from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
-from handpose.rotation.synthetic import (SyntheticPair, generator_cameras, headset_camera,  # noqa: E402
-                                         synthetic_pair)
 
 FRAMES = (20, 40, 80, 160, 500)
 ANGLES = (10, 20, 35, 60, 90, 135, 180)

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.synthetic_pairs import Noise, generator_cameras, synthetic_pair
 from handpose.geometry import axis_angle_to_matrix, rotation_angle
 from handpose.rotation import RotationReport, estimate_rotation, uncertainty
 from handpose.rotation.averaging import average_rotations, cycle_errors_deg
-from handpose.rotation.synthetic import Noise, generator_cameras, synthetic_pair
 from handpose.rotation.uncertainty import error_quantile_deg
 
 
@@ -121,7 +121,7 @@ def test_cycle_consistency_repairs_a_corrupted_pair_among_three_cameras():
     c0, c1, centre = generator_cameras(rng, 70)
     _, c2, _ = generator_cameras(np.random.default_rng(4), 60)
     # Put camera 2 at 110 deg from camera 1 and looking at the same hand (rotate c1 about the hand).
-    from handpose.rotation.synthetic import Camera
+    from bench.synthetic_pairs import Camera
     turn = axis_angle_to_matrix(np.array([0.0, 1.0, 0.2]), 110.0)
     c2 = Camera(c1.K, c1.R @ turn.T, c1.t)  # x_c2 = c1.R turn^T x_w + t: camera 1 turned about the origin
     cams = [c0, c1, c2]

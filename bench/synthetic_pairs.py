@@ -1,5 +1,6 @@
-"""Synthetic camera pairs with realistic hand predictions, to measure the estimators (and the
-coverage of their predicted error) where no real pair exists yet.
+"""Synthetic camera pairs with realistic hand predictions, to measure the estimators of
+handpose.rotation (and the coverage of their predicted error) where no real pair exists yet:
+research code for bench.bench_rotation_sweep and tests/test_rotation_quality.py, not the product's.
 
 A procedural 21-joint hand (palm, five articulated fingers) moves smoothly (sums of
 sinusoids in position, orientation and finger flexion) in front of two cameras; view 2 may
@@ -8,7 +9,8 @@ capture with a delay. The "predictions" carry the errors measured on real MediaP
 both views share (a misjudged finger; no epipolar error), a per-view, per-joint bias fixed in
 the hand's frame (each camera sees a slightly different hand), a slowly drifting per-frame
 shift of the whole hand and white noise per joint; the view-inconsistent part is sized so
-that the Sampson errors match the real capture's (median about 2.5-3.5 px over all joints)), and 3D hands
+that the Sampson errors match the real capture's (measured: median_sampson_all_px in
+bench/results/rotation_real.json, python -m bench.bench_rotation)), and 3D hands
 tilted by a fixed per-view rotation of 15-35 degrees (mostly about the camera's y axis),
 with per-frame jitter; some frames are outliers (2D thrown off, 3D in a random orientation)
 and some are wrong-hand detections in one view (the other hand, 15-25 cm away). Each camera
