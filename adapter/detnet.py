@@ -12,10 +12,10 @@ delta maps D (21x3, bone directions), location maps L (21x3, root-relative joint
 the 0 -> 9 bone). Joint j = L_j averaged over the map weighted by H_j (`readout` "weighted",
 the default) or read at the argmax of H_j ("argmax", the paper's); its confidence = max(H_j),
 its 2D peak the argmax cell either way. The weighted read-out is this project's departure from
-the paper, chosen by measurement (docs/results/readout.md: on held-out real frames 54.2 -> 48.2
-mm, on the STB pair 68.5 -> 41.5, on synthetic headset crops 69 -> 63 for the synthetic model;
-no training involved): the heatmap peak of these models is often cells off the joint, while the
-location maps are right near it, and a wrong argmax reads an untrained value.
+the paper, chosen by measurement with no training involved (lower errors on held-out real
+frames, the STB pair and synthetic headset crops; measured: docs/results/readout.md, written by
+`python -m diagnostics.readout`): the heatmap peak of these models is often cells off the joint,
+while the location maps are right near it, and a wrong argmax reads an untrained value.
 Parameter names are part of the checkpoint format: renaming a module is a breaking change.
 """
 
@@ -71,9 +71,10 @@ class DetNetConfig:
 
 
 FAITHFUL = DetNetConfig()
-# ~1.45 GMAC and 1.36 M parameters per 128x128 image (the faithful one: 13.76 GMAC,
-# 12.97 M): the same depths at 5/16 of the width, and a narrower squeeze and heads, since
-# the three 3x3 head convolutions at 32x32 would otherwise cost as much as the trunk.
+# About a tenth of the faithful one's multiply-accumulates and parameters per 128x128 image
+# (measured: bench/results/detnet.json, python -m bench.bench_detnet): the same depths at 5/16
+# of the width, and a narrower squeeze and heads, since the three 3x3 head convolutions at
+# 32x32 would otherwise cost as much as the trunk.
 LIGHT = DetNetConfig(trunk="light", stem=32, widths=(20, 20, 40, 80), squeeze=96, head=64)
 
 

@@ -1,7 +1,7 @@
 """How much of DetNet's 3D error is the crop's ray: each crop shows the hand as seen along the
 ray through the crop's centre, not along the camera's optical axis, and the crop alone cannot
-say how far off axis that ray is. On the headsets (104 deg across) the median crop's ray is
-36 deg off axis. This scores the same predictions two ways: as they come (taken to be in the
+say how far off axis that ray is. On the wide headset cameras a typical crop's ray is tens of
+degrees off axis (measured: the tilt column of docs/results/crop_ray.md). This scores the same predictions two ways: as they come (taken to be in the
 camera frame, as DetNet's labels were), and taken to be in the crop's ray frame and rotated
 back to the camera with the crop's K and box (`handpose.crop.crop_ray_rotation`), which a
 device that knows its intrinsics can do. No training; models trained with
