@@ -75,6 +75,7 @@ def test_a_set_scores_its_own_reference_zero_per_camera_and_per_pair():
         assert r[k] == pytest.approx(0.0, abs=1e-6), k
     assert r["r_paper_error_deg"] < 1e-4 and r["pair_angle_deg"] == pytest.approx(70.0)
     assert "dual_m_learned_r" not in table["all"]["truth"]
+    assert list(rows.pair_table(s, 1, 2, methods)) == ["all"]  # a set without a training block
 
 
 def test_means_over_pairs_order_the_methods_and_compare_adapted_pairs_like_with_like():

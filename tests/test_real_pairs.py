@@ -9,7 +9,6 @@ import pytest
 
 from adapter.data import real_pairs as rp
 from adapter.data.datasets import DataError, FolderPairDataset
-from handpose.geometry import axis_angle_to_matrix
 
 HAVE_SHARED = rp.capture_npz().is_file() and rp.images_dir().is_dir()
 needs_shared = pytest.mark.skipif(not HAVE_SHARED, reason=f"real capture not here: {rp.capture_npz()} / "

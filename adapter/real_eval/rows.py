@@ -72,8 +72,10 @@ def pair_frames_row(s: RealSet, a: int, b: int, pred: dict, frames: np.ndarray) 
 
 
 def pair_table(s: RealSet, a: int, b: int, methods: dict[str, dict],
-               train_frames: tuple[int, int]) -> dict[str, dict[str, dict]]:
-    """Every method's pair_row on the pair (a, b), on all its common frames and on those held
-    out of / inside the training block: {all | held_out | trained: {method: row}}."""
+               train_frames: tuple[int, int] | None = None) -> dict[str, dict[str, dict]]:
+    """Every method's pair_row on the pair (a, b), on all its common frames and, given a
+    training block, on those held out of / inside it: {all[, held_out, trained]: {method: row}}."""
+    common = s.common_frames(a, b)
+    subsets = {"all": common} if train_frames is None else frames_subsets(train_frames, common)
     return {sub: {m: pair_frames_row(s, a, b, p, frames) for m, p in methods.items()}
-            for sub, frames in frames_subsets(train_frames, s.common_frames(a, b)).items()}
+            for sub, frames in subsets.items()}

@@ -5,6 +5,14 @@ crops cut as every method gets them (one box rule for all), their affines and th
 reference of each of those frames in that view's camera frame; the set has the views'
 intrinsics and the pairs of views it scores as pairs, each with its calibrated R. The
 predictions (`predict`) are made on `crops`, the rows (`rows`) score them against `reference`.
+
+A new set plugs in beside the capture (capture.py) with a loader of its own that returns a
+RealSet; everything after it is shared:
+
+    s = my_set()                                    # -> RealSet
+    methods = {"shipped real": predict.model_predictions(path, s)}
+    rows.camera_table(s, methods)                   # Mono per view
+    rows.pair_table(s, a, b, methods)               # Mono-M / Dual-M per pair, where it has pairs
 """
 
 from __future__ import annotations
