@@ -6,8 +6,10 @@
 """
 
 from clients import errors, models
-from clients.client import DEFAULT_URL, AsyncClient, Client, Pair, pack_pairs
+from clients.calls import Pair
+from clients.client import DEFAULT_URL, AsyncClient, Client
 from clients.errors import ClientError, ServiceError, Unreachable
+from clients.inputs import pack_pairs
 
 __all__ = ["Client", "AsyncClient", "Pair", "pack_pairs", "errors", "models", "ClientError", "ServiceError",
            "Unreachable", "DEFAULT_URL"]

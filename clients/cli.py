@@ -27,7 +27,8 @@ from typing import Sequence, TextIO
 
 from clients import errors as E
 from clients import models as M
-from clients.client import DEFAULT_URL, Client, read_file
+from clients.client import DEFAULT_URL, Client
+from clients.inputs import read_file
 
 JOINTS = ("wrist", "thumb_mcp", "thumb_pip", "thumb_dip", "thumb_tip", "index_mcp", "index_pip", "index_dip",
           "index_tip", "middle_mcp", "middle_pip", "middle_dip", "middle_tip", "ring_mcp", "ring_pip", "ring_dip",

@@ -108,71 +108,259 @@ class InternalError(ServiceError):
     """A bug on the service side: its log says more."""
 
 
-# code -> (class name, base). Every code the service can answer (service/errors.py, the
-# registry, the adaptation intake, the jobs store); tests/test_clients.py checks it is complete.
-CODES: dict[str, tuple[str, type[ServiceError]]] = {
-    # images and boxes (service/engine.py)
-    "image_undecodable": ("ImageUndecodable", BadInput),
-    "image_empty": ("ImageEmpty", BadInput),
-    "image_too_large": ("ImageTooLarge", BadInput),
-    "box_invalid": ("BoxInvalid", BadInput),
-    "box_outside_image": ("BoxOutsideImage", BadInput),
-    "image_too_small": ("ImageTooSmall", BadInput),
-    "box_too_small": ("BoxTooSmall", BadInput),
-    # requests
-    "bad_request": ("BadRequest", BadInput),
-    "invalid_request": ("InvalidRequest", BadInput),
-    "field_missing": ("FieldMissing", BadInput),
-    "invalid_json": ("InvalidJSON", BadInput),
-    "unsupported_media_type": ("UnsupportedMediaType", BadInput),
-    "payload_too_large": ("PayloadTooLarge", BadInput),
-    "too_many_pairs": ("TooManyPairs", BadInput),
-    "not_acceptable": ("NotAcceptable", BadInput),
-    "method_not_allowed": ("MethodNotAllowed", BadInput),
-    # bundles (service/registry.py)
-    "archive_invalid": ("ArchiveInvalid", BadInput),
-    "archive_unsafe": ("ArchiveUnsafe", BadInput),
-    "archive_too_large": ("ArchiveTooLarge", BadInput),
-    "bundle_invalid": ("BundleInvalid", BadInput),
-    "bundle_not_found": ("BundleNotFound", NotFound),
-    "bundle_exists": ("BundleExists", Conflict),
-    "bundle_active": ("BundleActive", Conflict),
-    "no_previous_bundle": ("NoPreviousBundle", Conflict),
-    # adaptations and layout (service/adaptation.py, service/jobs.py)
-    "invalid_layout": ("InvalidLayout", BadInput),
-    "invalid_intrinsics": ("InvalidIntrinsics", BadInput),
-    "invalid_settings": ("InvalidSettings", BadInput),
-    "invalid_source": ("InvalidSource", BadInput),
-    "invalid_dataset": ("InvalidDataset", BadInput),
-    "path_outside_data": ("PathOutsideData", BadInput),
-    "pairs_layout": ("PairsLayout", BadInput),
-    "too_few_pairs": ("TooFewPairs", BadInput),
-    "no_recent_pairs": ("NoRecentPairs", Conflict),
-    "dataset_not_found": ("DatasetNotFound", NotFound),
-    "job_not_found": ("JobNotFound", NotFound),
-    "layout_busy": ("LayoutBusy", Conflict),
-    "job_state_conflict": ("JobStateConflict", Conflict),
-    "job_error": ("JobError", Conflict),
-    "job_store_schema": ("JobStoreSchema", InternalError),
-    # auth
-    "unauthorized": ("Unauthorized", AuthError),
-    "forbidden": ("Forbidden", AuthError),
-    "admin_disabled": ("AdminDisabled", AuthError),
-    # routes, load, crashes
-    "not_found": ("RouteNotFound", NotFound),
-    "overloaded": ("Overloaded", Unavailable),
-    "no_active_bundle": ("NoActiveBundle", Unavailable),
-    "unavailable": ("ServiceUnavailable", Unavailable),
-    "internal": ("Internal", InternalError),
-}
+# One class per code the service can answer (service/errors.py, the registry, the adaptation
+# intake, the jobs store); tests/test_clients.py checks none is missing.
 
-# One class per code, made from the table (a module constant, like the table itself).
+
+# images and boxes (service/engine.py)
+class ImageUndecodable(BadInput):
+    """The service answered code 'image_undecodable'."""
+    code = "image_undecodable"
+
+
+class ImageEmpty(BadInput):
+    """The service answered code 'image_empty'."""
+    code = "image_empty"
+
+
+class ImageTooLarge(BadInput):
+    """The service answered code 'image_too_large'."""
+    code = "image_too_large"
+
+
+class BoxInvalid(BadInput):
+    """The service answered code 'box_invalid'."""
+    code = "box_invalid"
+
+
+class BoxOutsideImage(BadInput):
+    """The service answered code 'box_outside_image'."""
+    code = "box_outside_image"
+
+
+class ImageTooSmall(BadInput):
+    """The service answered code 'image_too_small'."""
+    code = "image_too_small"
+
+
+class BoxTooSmall(BadInput):
+    """The service answered code 'box_too_small'."""
+    code = "box_too_small"
+
+
+# requests
+class BadRequest(BadInput):
+    """The service answered code 'bad_request'."""
+    code = "bad_request"
+
+
+class InvalidRequest(BadInput):
+    """The service answered code 'invalid_request'."""
+    code = "invalid_request"
+
+
+class FieldMissing(BadInput):
+    """The service answered code 'field_missing'."""
+    code = "field_missing"
+
+
+class InvalidJSON(BadInput):
+    """The service answered code 'invalid_json'."""
+    code = "invalid_json"
+
+
+class UnsupportedMediaType(BadInput):
+    """The service answered code 'unsupported_media_type'."""
+    code = "unsupported_media_type"
+
+
+class PayloadTooLarge(BadInput):
+    """The service answered code 'payload_too_large'."""
+    code = "payload_too_large"
+
+
+class TooManyPairs(BadInput):
+    """The service answered code 'too_many_pairs'."""
+    code = "too_many_pairs"
+
+
+class NotAcceptable(BadInput):
+    """The service answered code 'not_acceptable'."""
+    code = "not_acceptable"
+
+
+class MethodNotAllowed(BadInput):
+    """The service answered code 'method_not_allowed'."""
+    code = "method_not_allowed"
+
+
+# bundles (service/registry.py)
+class ArchiveInvalid(BadInput):
+    """The service answered code 'archive_invalid'."""
+    code = "archive_invalid"
+
+
+class ArchiveUnsafe(BadInput):
+    """The service answered code 'archive_unsafe'."""
+    code = "archive_unsafe"
+
+
+class ArchiveTooLarge(BadInput):
+    """The service answered code 'archive_too_large'."""
+    code = "archive_too_large"
+
+
+class BundleInvalid(BadInput):
+    """The service answered code 'bundle_invalid'."""
+    code = "bundle_invalid"
+
+
+class BundleNotFound(NotFound):
+    """The service answered code 'bundle_not_found'."""
+    code = "bundle_not_found"
+
+
+class BundleExists(Conflict):
+    """The service answered code 'bundle_exists'."""
+    code = "bundle_exists"
+
+
+class BundleActive(Conflict):
+    """The service answered code 'bundle_active'."""
+    code = "bundle_active"
+
+
+class NoPreviousBundle(Conflict):
+    """The service answered code 'no_previous_bundle'."""
+    code = "no_previous_bundle"
+
+
+# adaptations and layout (service/adaptation.py, service/jobs.py)
+class InvalidLayout(BadInput):
+    """The service answered code 'invalid_layout'."""
+    code = "invalid_layout"
+
+
+class InvalidIntrinsics(BadInput):
+    """The service answered code 'invalid_intrinsics'."""
+    code = "invalid_intrinsics"
+
+
+class InvalidSettings(BadInput):
+    """The service answered code 'invalid_settings'."""
+    code = "invalid_settings"
+
+
+class InvalidSource(BadInput):
+    """The service answered code 'invalid_source'."""
+    code = "invalid_source"
+
+
+class InvalidDataset(BadInput):
+    """The service answered code 'invalid_dataset'."""
+    code = "invalid_dataset"
+
+
+class PathOutsideData(BadInput):
+    """The service answered code 'path_outside_data'."""
+    code = "path_outside_data"
+
+
+class PairsLayout(BadInput):
+    """The service answered code 'pairs_layout'."""
+    code = "pairs_layout"
+
+
+class TooFewPairs(BadInput):
+    """The service answered code 'too_few_pairs'."""
+    code = "too_few_pairs"
+
+
+class NoRecentPairs(Conflict):
+    """The service answered code 'no_recent_pairs'."""
+    code = "no_recent_pairs"
+
+
+class DatasetNotFound(NotFound):
+    """The service answered code 'dataset_not_found'."""
+    code = "dataset_not_found"
+
+
+class JobNotFound(NotFound):
+    """The service answered code 'job_not_found'."""
+    code = "job_not_found"
+
+
+class LayoutBusy(Conflict):
+    """The service answered code 'layout_busy'."""
+    code = "layout_busy"
+
+
+class JobStateConflict(Conflict):
+    """The service answered code 'job_state_conflict'."""
+    code = "job_state_conflict"
+
+
+class JobError(Conflict):
+    """The service answered code 'job_error'."""
+    code = "job_error"
+
+
+class JobStoreSchema(InternalError):
+    """The service answered code 'job_store_schema'."""
+    code = "job_store_schema"
+
+
+# auth
+class Unauthorized(AuthError):
+    """The service answered code 'unauthorized'."""
+    code = "unauthorized"
+
+
+class Forbidden(AuthError):
+    """The service answered code 'forbidden'."""
+    code = "forbidden"
+
+
+class AdminDisabled(AuthError):
+    """The service answered code 'admin_disabled'."""
+    code = "admin_disabled"
+
+
+# routes, load, crashes
+class RouteNotFound(NotFound):
+    """The service answered code 'not_found'."""
+    code = "not_found"
+
+
+class Overloaded(Unavailable):
+    """The service answered code 'overloaded'."""
+    code = "overloaded"
+
+
+class NoActiveBundle(Unavailable):
+    """The service answered code 'no_active_bundle'."""
+    code = "no_active_bundle"
+
+
+class ServiceUnavailable(Unavailable):
+    """The service answered code 'unavailable'."""
+    code = "unavailable"
+
+
+class Internal(InternalError):
+    """The service answered code 'internal'."""
+    code = "internal"
+
+
+# code -> class: every class above that names its own code, in the order written.
 ERROR_TYPES: dict[str, type[ServiceError]] = {
-    code: type(name, (base,), {"code": code, "__doc__": f"The service answered code {code!r}.",
-                               "__module__": __name__})
-    for code, (name, base) in CODES.items()
+    cls.code: cls for cls in list(globals().values())
+    if isinstance(cls, type) and issubclass(cls, ServiceError) and cls is not ServiceError and "code" in vars(cls)
 }
-globals().update({cls.__name__: cls for cls in ERROR_TYPES.values()})
+# code -> (class name, base), as ERROR_TYPES.
+CODES: dict[str, tuple[str, type[ServiceError]]] = {code: (cls.__name__, cls.__bases__[0])
+                                                    for code, cls in ERROR_TYPES.items()}
 
 _BY_STATUS: dict[int, type[ServiceError]] = {400: BadInput, 401: AuthError, 403: AuthError, 404: NotFound,
                                              409: Conflict, 413: BadInput, 415: BadInput, 422: BadInput,

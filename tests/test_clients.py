@@ -19,7 +19,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from clients import AsyncClient, Client, Pair
+from clients import AsyncClient, Client, Pair, calls
 from clients import errors as E
 from clients import models as M
 from clients.client import METHODS
@@ -68,6 +68,19 @@ def test_both_clients_have_the_same_methods_and_signatures():
         s, a = getattr(Client, name), getattr(AsyncClient, name)
         assert inspect.signature(s) == inspect.signature(a), name
         assert inspect.iscoroutinefunction(a) and not inspect.iscoroutinefunction(s), name
+
+
+def test_every_operation_is_a_method_of_both_clients_with_its_parameters():
+    """clients/calls.py builds each request once; both clients have one method per operation
+    (METHODS), written in source, taking exactly the parameters of its request builder."""
+    operations = {n for n, f in vars(calls).items()
+                  if inspect.isfunction(f) and f.__module__ == calls.__name__ and not n.startswith("_")}
+    public = {n for n in vars(Client) if not n.startswith("_")} - {"wait", "close"}
+    assert set(METHODS) == operations == public and len(METHODS) == len(set(METHODS))
+    for name in METHODS:
+        params = list(inspect.signature(getattr(calls, name)).parameters.values())
+        assert list(inspect.signature(getattr(Client, name)).parameters.values())[1:] == params, name
+        assert getattr(Client, name).__doc__ == getattr(AsyncClient, name).__doc__, name
 
 
 def test_the_client_imports_without_numpy():

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from clients import models as M
-from clients.client import METHODS, Client, Pair
+from clients import Pair, calls
+from clients.client import METHODS
 
 # client dataclass -> the service's schema component
 SCHEMAS = {M.Health: "Health", M.Ready: "Ready", M.ViewPose: "ViewPose", M.FusedPose: "FusedPose",
@@ -78,16 +79,14 @@ def test_every_route_the_client_calls_is_in_the_schema(openapi, tmp_path):
     pairs = tmp_path / "pairs"
     for v in ("view1", "view2"):
         (pairs / v).mkdir(parents=True)
-    args = {"_pose": (png, png), "_pose_many": ([Pair(png, png)],), "_bundle": ("b",), "_download_bundle": ("b",),
-            "_upload_bundle": (b"x",), "_activate_bundle": ("b",), "_delete_bundle": ("b",),
-            "_adapt": ("rig", pairs), "_job": ("j",), "_cancel": ("j",), "_job_logs": ("j",), "_set_layout": ("rig",)}
-    c = Client("http://127.0.0.1:1")
+    args = {"pose": (png, png), "pose_many": ([Pair(png, png)],), "bundle": ("b",), "download_bundle": ("b",),
+            "upload_bundle": (b"x",), "activate_bundle": ("b",), "delete_bundle": ("b",),
+            "adapt": ("rig", pairs), "job": ("j",), "cancel": ("j",), "job_logs": ("j",), "set_layout": ("rig",)}
     templates = {(m.upper(), re.compile("^" + re.sub(r"\{[^}]+\}", "[^/]+", p) + "$"))
                  for p, ops in openapi["paths"].items() for m in ops}
-    for name, builder in METHODS.items():
-        call = getattr(c, builder)(*args.get(builder, ()))
+    for name in METHODS:
+        call = getattr(calls, name)(*args.get(name, ()))
         assert any(m == call.method and t.match(call.path) for m, t in templates), f"{name}: {call.method} {call.path}"
-    c.close()
 
 
 def test_job_layout_and_alarm_fields_match_the_service_serialisers(tmp_path):
