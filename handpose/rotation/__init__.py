@@ -11,8 +11,9 @@ convention, in the undistorted pinhole model unless distortion coefficients are 
 One entry point per job:
 
 - `estimate_rotation` (estimate.py): one pair. The 3D route (route3d.py), the 2D epipolar
-  route (epipolar.py), the combined robust refinement (refine.py), the predicted error
-  (uncertainty.py) and the `RotationReport` (report.py) with `acceptable(max_deg)`.
+  route (route2d.py, on the two-view geometry of handpose.epipolar), the combined robust
+  refinement (refine.py), the predicted error (uncertainty.py) and the `RotationReport`
+  (report.py) with `acceptable(max_deg)`.
 - `average_rotations` / `estimate_rotations` (averaging.py): three or more cameras; pair
   rotations made cycle consistent (R_jk R_ij ≈ R_ik), the inconsistent pair found and fixed.
 
@@ -21,16 +22,16 @@ numpy + OpenCV only (the shared package's dependency set; no scipy, no torch).
 
 from handpose.crop import crop_to_full, invert_affine
 from handpose.rotation.averaging import Averaged, average_rotations, cycle_errors_deg, estimate_rotations
-from handpose.rotation.epipolar import Epipolar, rotation_from_epipolar, sampson_distance
 from handpose.rotation.estimate import estimate_rotation
 from handpose.rotation.refine import Combined
 from handpose.rotation.report import RotationReport
+from handpose.rotation.route2d import Epipolar, rotation_from_epipolar
 from handpose.rotation.route3d import Rotation3D, rotation_from_3d
 from handpose.rotation.so3 import robust_mean_rotation, so3_exp, so3_log
 
 __all__ = [
     "so3_log", "so3_exp", "robust_mean_rotation", "invert_affine", "crop_to_full",
-    "sampson_distance", "Rotation3D", "Epipolar", "Combined", "RotationReport",
+    "Rotation3D", "Epipolar", "Combined", "RotationReport",
     "rotation_from_3d", "rotation_from_epipolar", "estimate_rotation",
     "Averaged", "average_rotations", "cycle_errors_deg", "estimate_rotations",
 ]

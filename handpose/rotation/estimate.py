@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from handpose.geometry import rotation_angle
-from handpose.rotation.epipolar import correspondences, rotation_from_epipolar
+from handpose.rotation.route2d import correspondences, rotation_from_epipolar
 from handpose.rotation.refine import combined
 from handpose.rotation.report import RotationReport
 from handpose.rotation.route3d import rotation_from_3d

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from handpose.rotation.epipolar import (Correspondences, bearings, fundamental, linear_translation,
-                                        sampson_distance, skew)
+from handpose.epipolar import bearings, fundamental, linear_translation, sampson_distance, skew
+from handpose.rotation.route2d import Correspondences
 from handpose.rotation.so3 import EPS as _EPS, so3_log
 
 

@@ -1,4 +1,4 @@
-"""The 2D epipolar route (intrinsics known): joints' 2D positions in both images as point
+"""The rotation's 2D epipolar route (intrinsics known): joints' 2D positions in both images as point
 correspondences; RANSAC essential matrix on normalised points (OpenCV's classic RANSAC or
 one of its USAC variants, MAGSAC++ among them), the cheirality check for R and the
 translation direction, and explicit degeneracy tests (too few points, no spread, pure
@@ -15,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from handpose.epipolar import bearings, sampson_distance
 from handpose.geometry import kabsch
 
 
@@ -30,47 +31,12 @@ def _undistort(uv: np.ndarray, k: np.ndarray, dist: np.ndarray | None) -> tuple[
     return und[:, :2] / und[:, 2:], xn
 
 
-def skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def sampson_distance(f: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
-    """Signed Sampson distance (first-order geometric error of both points together) of
-    correspondences u1, u2 (P, 2) under a fundamental/essential matrix f (3, 3) with
-    u2^T f u1 = 0. Units of u (pixels for pixels and F, normalised for E)."""
-    h1 = np.concatenate([u1, np.ones((len(u1), 1))], -1)
-    h2 = np.concatenate([u2, np.ones((len(u2), 1))], -1)
-    fu1 = h1 @ f.T
-    ftu2 = h2 @ f
-    num = (h2 * fu1).sum(-1)
-    den = fu1[:, 0] ** 2 + fu1[:, 1] ** 2 + ftu2[:, 0] ** 2 + ftu2[:, 1] ** 2
-    return num / np.sqrt(np.maximum(den, 1e-300))
-
-
-def fundamental(r: np.ndarray, t: np.ndarray, k1: np.ndarray, k2: np.ndarray) -> np.ndarray:
-    """F = K2^-T [t]x R K1^-1 for x2 = R x1 + t."""
-    return np.linalg.inv(k2).T @ skew(t) @ r @ np.linalg.inv(k1)
-
-
-def bearings(xn: np.ndarray) -> np.ndarray:
-    b = np.concatenate([xn, np.ones((len(xn), 1))], -1)
-    return b / np.linalg.norm(b, axis=-1, keepdims=True)
-
-
 def _project(x: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Camera-frame directions (P, 3) -> pixels (P, 2); points behind get a huge value
     instead of a mirrored image (they are wrong for a rotation-only model anyway)."""
     z = x[:, 2:]
     p = x @ k.T
     return np.where(z > 1e-9, p[:, :2] / np.maximum(p[:, 2:], 1e-300), 1e9)
-
-
-def linear_translation(r: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
-    """Translation direction given R: b2 . (t x R b1) = t . (R b1 x b2) = 0 for every
-    correspondence, so t is the least singular vector of the stacked cross products."""
-    a = np.cross(b1 @ r.T, b2)
-    _, _, vt = np.linalg.svd(a, full_matrices=False)
-    return vt[-1]
 
 
 def _rotation_only(b1: np.ndarray, b2: np.ndarray, iters: int = 10) -> np.ndarray:
