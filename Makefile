@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: setup run test test-quick bench bench-all bundle clean
+.PHONY: setup run lint test test-quick bench bench-all bundle clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,7 +20,16 @@ run: $(STAMP)
 	@echo "S2DHand service: http://$${S2DHAND_HOST:-127.0.0.1}:$${S2DHAND_PORT:-8000} (API docs at /docs)"
 	S2DHAND_DATA_DIR=$${S2DHAND_DATA_DIR:-data/service} $(PY) -m service
 
-test: $(STAMP)
+# ruff (rules and their exceptions in pyproject.toml) over the product and the tests, then pylint's
+# duplicate-code check (six or more similar lines between two modules) over the product.
+PRODUCT := handpose adapter service clients bench $(wildcard diagnostics)
+LINTED := $(PRODUCT) tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check $(LINTED)
+	$(VENV)/bin/pylint $(PRODUCT)
+
+test: lint
 	$(PY) -m pytest -q
 
 # The inner loop: everything but the tests marked slow.

@@ -165,4 +165,5 @@ def layout() -> Call:
 
 
 def set_layout(name: str, intrinsics: dict | None = None) -> Call:
-    return Call("PUT", "/v1/layout", _json(M.Layout), admin=True, kwargs={"json": {"name": name, "intrinsics": intrinsics}})
+    return Call("PUT", "/v1/layout", _json(M.Layout), admin=True,
+                kwargs={"json": {"name": name, "intrinsics": intrinsics}})

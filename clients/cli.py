@@ -21,9 +21,10 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Sequence, TextIO
+from typing import TextIO
 
 from clients import errors as E
 from clients import models as M
@@ -53,7 +54,8 @@ def joints_table(result: M.PoseResult) -> str:
              f"{result.timings.total_ms:.0f} ms  "
              + "  ".join(f"view {k} {'hand' if v.hand_found else 'NO HAND'} (quality {v.quality:.1f})"
                          for k, v in ((1, result.view1), (2, result.view2))),
-             f"{'#':>2} {'joint':<11} {'x mm':>8} {'y mm':>8} {'z mm':>8} {'u1 px':>7} {'v1 px':>7} {'u2 px':>7} {'v2 px':>7} {'conf':>5}"]
+             f"{'#':>2} {'joint':<11} {'x mm':>8} {'y mm':>8} {'z mm':>8} "
+             f"{'u1 px':>7} {'v1 px':>7} {'u2 px':>7} {'v2 px':>7} {'conf':>5}"]
     for i, (xyz, uv1, uv2) in enumerate(zip(result.fused.view1_mm, result.view1.uv_px, result.view2.uv_px)):
         conf = min(result.view1.confidence[i], result.view2.confidence[i])
         lines.append(f"{i:>2} {JOINTS[i] if i < len(JOINTS) else '?':<11} {xyz[0]:8.1f} {xyz[1]:8.1f} {xyz[2]:8.1f} "
@@ -98,7 +100,8 @@ def cmd_adapt(c: Client, a, out: TextIO) -> int:
         _print_json(job, out) if a.json else out.write(f"job {job.id} {job.state} (layout {job.layout})\n")
         return EXIT_OK
     err = sys.stderr
-    job = c.wait(job.id, timeout_s=a.timeout, poll_s=a.poll, on_progress=lambda j: (err.write(_progress_line(j)), err.flush()))
+    job = c.wait(job.id, timeout_s=a.timeout, poll_s=a.poll,
+                 on_progress=lambda j: (err.write(_progress_line(j)), err.flush()))
     err.write("\n")
     if a.json:
         _print_json(job, out)
@@ -198,7 +201,8 @@ def cmd_stream(c: Client, a, out: TextIO) -> int:
             lat.append((time.monotonic() - t0) * 1000)
             n += 1
             fps = n / max(time.monotonic() - start, 1e-9)
-            sys.stderr.write(f"\rframe {n:>6}  {fps:5.1f} fps  latency {lat[-1]:6.1f} ms (server {r.timings.total_ms:5.1f})  "
+            sys.stderr.write(f"\rframe {n:>6}  {fps:5.1f} fps  latency {lat[-1]:6.1f} ms "
+                             f"(server {r.timings.total_ms:5.1f})  "
                              f"disagreement {'-' if r.disagreement_deg is None else f'{r.disagreement_deg:5.1f}'} deg ")
             sys.stderr.flush()
             if a.json:
@@ -248,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--layout", help="the new layout's name (default: the registered one)")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--pairs", help="a folder (view1/, view2/) or .tar/.zip of pairs")
-    src.add_argument("--recent", dest="source", action="store_const", const="recent", help="the recently kept request pairs")
+    src.add_argument("--recent", dest="source", action="store_const", const="recent",
+                     help="the recently kept request pairs")
     src.add_argument("--dataset", help="a data set under the service's data folder")
     s.add_argument("--settings", help="adapt options as JSON text, e.g. '{\"epochs\": 1}'")
     s.add_argument("--no-activate", action="store_true", help="keep serving the old bundle when it is done")

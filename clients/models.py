@@ -11,7 +11,7 @@ import dataclasses
 import types
 import typing
 from dataclasses import dataclass
-from typing import Any, Optional, TypeVar
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 
@@ -91,9 +91,9 @@ class PoseResult:
     view2: ViewPose
     hand_found: bool                    # both views show a hand; else fused / disagreement describe none
     fused: FusedPose
-    disagreement_deg: Optional[float]   # degrees; None when undefined (degenerate joints)
+    disagreement_deg: float | None      # degrees; None when undefined (degenerate joints)
     timings: Timings
-    stream: Optional[str] = None
+    stream: str | None = None
 
 
 @dataclass(frozen=True)
@@ -118,26 +118,30 @@ class BundleInfo:
     rotation: list[list[float]]     # 3x3, x2 = R @ x1
     provenance: dict
     parity: dict
-    check: Optional[dict] = None
+    check: dict | None = None
 
 
 @dataclass(frozen=True)
 class BundleList:
-    active: Optional[str]
-    previous: Optional[str]
+    active: str | None
+    previous: str | None
     bundles: list[BundleInfo]
 
 
 @dataclass(frozen=True)
 class ActiveBundle:
     active: str
-    previous: Optional[str]
+    previous: str | None
 
 
 # --------------------------------------------------------------------------- adaptations
 TERMINAL_STATES = ("done", "rejected", "failed", "cancelled")
 
 
+# The service's job record as it answers it (service/jobs.py): the client imports nothing of the
+# service, and tests/test_clients_contract.py checks the two agree, so the duplicate-code check
+# leaves this copy be.
+# pylint: disable=duplicate-code
 @dataclass(frozen=True)
 class Job:
     id: str
@@ -145,20 +149,20 @@ class Job:
     state: str                      # queued running exporting checking interrupted | done rejected failed cancelled
     created: str
     updated: str
-    source: Optional[dict]
+    source: dict | None
     settings: dict
-    base_bundle: Optional[str]
+    base_bundle: str | None
     progress: dict                  # {"step", "total", "losses"} once running
-    bundle: Optional[str]           # the bundle it made, once exported
+    bundle: str | None              # the bundle it made, once exported
     activated: bool
-    check: Optional[dict]
-    error: Optional[str]
+    check: dict | None
+    error: str | None
     attempts: int
     cancel_requested: bool
     # What became of activating its bundle: None (nothing to await: not done, activate=false, or
     # a service from before this field), "pending" (done, not yet activated), "activated", "failed".
-    activation: Optional[str] = None
-    activation_error: Optional[str] = None
+    activation: str | None = None
+    activation_error: str | None = None
 
     @property
     def finished(self) -> bool:
@@ -176,6 +180,8 @@ class Job:
         step, total = self.progress.get("step"), self.progress.get("total")
         return min(1.0, step / total) if step is not None and total else None
 
+# pylint: enable=duplicate-code
+
 
 @dataclass(frozen=True)
 class JobList:
@@ -188,24 +194,24 @@ class Alarm:
     changed: bool
     requests: int
     reference_ready: bool
-    bundle_id: Optional[str] = None
-    since: Optional[str] = None
-    since_request: Optional[int] = None
-    route: Optional[str] = None
-    confident_requests: Optional[int] = None
-    reset_at: Optional[str] = None
-    rotation_shift_deg: Optional[float] = None
-    rotation_threshold_deg: Optional[float] = None
-    median_disagreement_deg: Optional[float] = None
-    epipolar_px: Optional[float] = None
-    epipolar_reference_px: Optional[float] = None
-    epipolar_threshold_px: Optional[float] = None
-    intrinsics: Optional[bool] = None
-    window: Optional[int] = None
+    bundle_id: str | None = None
+    since: str | None = None
+    since_request: int | None = None
+    route: str | None = None
+    confident_requests: int | None = None
+    reset_at: str | None = None
+    rotation_shift_deg: float | None = None
+    rotation_threshold_deg: float | None = None
+    median_disagreement_deg: float | None = None
+    epipolar_px: float | None = None
+    epipolar_reference_px: float | None = None
+    epipolar_threshold_px: float | None = None
+    intrinsics: bool | None = None
+    window: int | None = None
 
 
 @dataclass(frozen=True)
 class Layout:
-    name: Optional[str]
-    intrinsics: Optional[dict]
+    name: str | None
+    intrinsics: dict | None
     alarm: Alarm

@@ -73,7 +73,7 @@ class HandPresence:
                 "bias": float(self.bias), "threshold": float(self.threshold), **self.figures}
 
     @classmethod
-    def from_manifest(cls, d: dict[str, Any]) -> "HandPresence":
+    def from_manifest(cls, d: dict[str, Any]) -> HandPresence:
         """Parse a manifest's `hand_presence`; ValueError naming the key when malformed."""
         if not isinstance(d, dict):
             raise ValueError("hand_presence must be an object")

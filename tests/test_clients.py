@@ -84,7 +84,8 @@ def test_every_operation_is_a_method_of_both_clients_with_its_parameters():
 
 
 def test_the_client_imports_without_numpy():
-    code = "import sys, clients, clients.cli; print(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'cv2')))"
+    code = ("import sys, clients, clients.cli; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'cv2')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -143,7 +144,8 @@ def test_health_and_pose_match_the_raw_answer(client, server):
     files = {"view1": LEFT.read_bytes(), "view2": RIGHT.read_bytes()}
     raw = httpx.post(f"{server.url}/v1/pose", files=files, timeout=60,
                      data={"box1": ",".join(map(repr, BOX1)), "box2": ",".join(map(repr, BOX2)), "hand": "left"}).json()
-    assert r.fused.view1_mm == raw["fused"]["view1_mm"] and r.view2.uv_px == raw["view2"]["uv_px"]  # same engine, same bytes
+    # same engine, same bytes
+    assert r.fused.view1_mm == raw["fused"]["view1_mm"] and r.view2.uv_px == raw["view2"]["uv_px"]
     # bytes instead of paths, no boxes: the full-image rule
     whole = client.pose(LEFT.read_bytes(), RIGHT.read_bytes())
     assert whole.view1.box_source == "full_image"
@@ -209,7 +211,8 @@ def test_async_client_same_answers(server, tmp_path):
     with Client(server.url, ADMIN_TOKEN, timeout=120) as c:
         assert health == c.health() and info == c.bundle(listing.active) and isinstance(jobs, M.JobList)
         assert r.fused == c.pose(LEFT, RIGHT, box1=BOX1, box2=BOX2, hand="left").fused
-    assert _flat(batch.results[0].fused.view1_mm) == pytest.approx(_flat(r.fused.view1_mm), abs=1e-3) and data[:2] == b"\x1f\x8b"
+    assert _flat(batch.results[0].fused.view1_mm) == pytest.approx(_flat(r.fused.view1_mm), abs=1e-3)
+    assert data[:2] == b"\x1f\x8b"
 
 
 # --------------------------------------------------------------------------- errors
@@ -220,8 +223,8 @@ def _codes_in_service() -> set[str]:
 
     codes = set(SE.IMAGE_STATUS) | set(SE.REGISTRY_STATUS) | set(SE.HTTP_CODES.values()) | {"internal", "field_missing",
                                                                                               "invalid_request"}
-    pattern = re.compile(r'(?:ServiceError|IntakeError|RegistryError|ImageError)\(\s*(?:\d+,\s*)?"([a-z_]+)"|^\s+code = "([a-z_]+)"',
-                         re.M)
+    pattern = re.compile(r'(?:ServiceError|IntakeError|RegistryError|ImageError)\(\s*(?:\d+,\s*)?"([a-z_]+)"'
+                         r'|^\s+code = "([a-z_]+)"', re.M)
     for path in (ROOT / "service").rglob("*.py"):
         for m in pattern.finditer(path.read_text()):
             codes.add(m.group(1) or m.group(2))
@@ -277,8 +280,10 @@ def test_error_codes_of_the_live_service_map_to_their_exceptions(client, server,
         assert _expect(E.Forbidden, bad.jobs).status == 403
     # codes the client's own calls cannot provoke: raw requests, the answer parsed by error_for
     raw = [(httpx.post(f"{server.url}/v1/pose", files={"view1": png}), E.FieldMissing),
-           (httpx.post(f"{server.url}/v1/pose", content=b"x", headers={"Content-Type": "text/plain"}), E.UnsupportedMediaType),
-           (httpx.put(f"{server.url}/v1/layout", content=b"{", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}), E.InvalidJSON),
+           (httpx.post(f"{server.url}/v1/pose", content=b"x", headers={"Content-Type": "text/plain"}),
+            E.UnsupportedMediaType),
+           (httpx.put(f"{server.url}/v1/layout", content=b"{", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}),
+            E.InvalidJSON),
            (httpx.get(f"{server.url}/v1/nothing-here"), E.RouteNotFound),
            (httpx.post(f"{server.url}/v1/pose/json", json={"view1": 3}), E.InvalidRequest)]
     for r, cls in raw:
@@ -495,7 +500,8 @@ def test_the_viewer_routes_serve_the_page_and_nothing_else(server):
         assert h.get("/static/viewer.js").headers["content-type"].startswith("text/javascript")
         assert h.get("/static/stb/boxes.json").json()["hand"] == "left"
         assert h.get("/static/stb/BB_left_0.png").content == LEFT.read_bytes()
-        for path in ("/static/index.html", "/static/stb/camera_params.json", "/static/..%2Fapp.py", "/static/stb/..%2F..%2FREADME.md"):
+        for path in ("/static/index.html", "/static/stb/camera_params.json", "/static/..%2Fapp.py",
+                     "/static/stb/..%2F..%2FREADME.md"):
             r = h.get(path)
             assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", path
         assert "/" not in h.get("/openapi.json").json()["paths"]  # a page, not the API
@@ -503,5 +509,6 @@ def test_the_viewer_routes_serve_the_page_and_nothing_else(server):
 
 @pytest.mark.skipif(__import__("shutil").which("node") is None, reason="needs node for a syntax check of viewer.js")
 def test_viewer_js_parses():
-    r = subprocess.run(["node", "--check", str(ROOT / "service" / "static" / "viewer.js")], capture_output=True, text=True)
+    r = subprocess.run(["node", "--check", str(ROOT / "service" / "static" / "viewer.js")], capture_output=True,
+                       text=True)
     assert r.returncode == 0, r.stderr

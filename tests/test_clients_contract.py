@@ -13,8 +13,8 @@ import typing
 import numpy as np
 import pytest
 
-from clients import models as M
 from clients import Pair, calls
+from clients import models as M
 from clients.client import METHODS
 
 # client dataclass -> the service's schema component
@@ -93,7 +93,8 @@ def test_job_layout_and_alarm_fields_match_the_service_serialisers(tmp_path):
     from service.alarm import LayoutAlarm
     from service.jobs import Job
 
-    job = Job(id="j1", layout="rig", state="queued", created="t", updated="t", spec={"source": {"kind": "recent"}}).to_dict()
+    job = Job(id="j1", layout="rig", state="queued", created="t", updated="t",
+              spec={"source": {"kind": "recent"}}).to_dict()
     assert set(job) == {f.name for f in dataclasses.fields(M.Job)}
     assert M.from_json(M.Job, job).state == "queued"
     alarm = {**LayoutAlarm(np.eye(3)).status(), "bundle_id": None}  # what Adaptations.alarm_status answers

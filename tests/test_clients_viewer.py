@@ -11,14 +11,15 @@ import os
 import pytest
 
 from clients import Client
-from tests.browser import chromium, needs_chromium, wait_for
 from service_harness import ADMIN_TOKEN, ROOT, STB
+from tests.browser import chromium, needs_chromium, wait_for
 
 # The committed screenshot is rewritten only on request (S2DHAND_UPDATE_SCREENSHOT=1), so a
 # test run leaves the work tree as it found it.
 SCREENSHOT = ROOT / "docs" / "viewer.png"
 # The viewer's joint colours (viewer.js): wrist, then thumb .. little.
-PALETTE = {(0, 0, 0), (0xE6, 0x19, 0x4B), (0xF5, 0x82, 0x31), (0x3C, 0xB4, 0x4B), (0x43, 0x63, 0xD8), (0x91, 0x1E, 0xB4)}
+PALETTE = {(0, 0, 0), (0xE6, 0x19, 0x4B), (0xF5, 0x82, 0x31), (0x3C, 0xB4, 0x4B), (0x43, 0x63, 0xD8),
+           (0x91, 0x1E, 0xB4)}
 
 pytestmark = needs_chromium
 
@@ -44,7 +45,8 @@ def _wait_posed(driver) -> None:
 # outline where points overlap; never the photo underneath.
 PIXELS = """
 const key = arguments[0], c = document.getElementById(key), ctx = c.getContext('2d');
-return viewer.drawn[key].map(([u, v]) => Array.from(ctx.getImageData(Math.round(u), Math.round(v), 1, 1).data.slice(0, 3)));
+return viewer.drawn[key].map(([u, v]) =>
+  Array.from(ctx.getImageData(Math.round(u), Math.round(v), 1, 1).data.slice(0, 3)));
 """
 
 

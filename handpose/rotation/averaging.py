@@ -14,8 +14,9 @@ wrong; the least trusted one is blamed, the most likely culprit when one pair is
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

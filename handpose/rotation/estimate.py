@@ -8,13 +8,20 @@ from typing import Any
 import numpy as np
 
 from handpose.geometry import rotation_angle
-from handpose.rotation.route2d import correspondences, rotation_from_epipolar
 from handpose.rotation.refine import combined
 from handpose.rotation.report import RotationReport
+from handpose.rotation.route2d import correspondences, rotation_from_epipolar
 from handpose.rotation.route3d import rotation_from_3d
-from handpose.rotation.uncertainty import (BIAS_PX, LEAN_RATIO, MIN_FRAMES, NARROW_DEG, THREE_D_BIAS_DEG,
-                                           error_quantile_deg, floor_deg, predicted_error_deg)
-
+from handpose.rotation.uncertainty import (
+    BIAS_PX,
+    LEAN_RATIO,
+    MIN_FRAMES,
+    NARROW_DEG,
+    THREE_D_BIAS_DEG,
+    error_quantile_deg,
+    floor_deg,
+    predicted_error_deg,
+)
 
 _METHODS = ("auto", "3d_robust", "3d_chordal", "3d_kabsch_all", "2d_epipolar", "combined")
 

@@ -17,7 +17,8 @@ import numpy as np
 
 from handpose.epipolar import bearings, fundamental, linear_translation, sampson_distance, skew
 from handpose.rotation.route2d import Correspondences
-from handpose.rotation.so3 import EPS as _EPS, so3_log
+from handpose.rotation.so3 import EPS as _EPS
+from handpose.rotation.so3 import so3_log
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,7 +162,7 @@ def refine(c: Correspondences, r0: np.ndarray, t0: np.ndarray | None,
     obj = objective(d, p)
     lam = 1e-3
     it = 0
-    for it in range(1, max_iters + 1):
+    for it in range(1, max_iters + 1):  # noqa: B007 (the count of iterations run is returned)
         jac = _central_jacobian(residuals, apply, r, t, delay, n_par)
         # IRLS weights of the Cauchy loss on the data terms; the priors are plain quadratic.
         wts = np.concatenate([1.0 / (1.0 + (d / scale_px) ** 2), np.ones(len(p))])

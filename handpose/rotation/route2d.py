@@ -226,10 +226,10 @@ def rotation_from_epipolar(uv1: np.ndarray, uv2: np.ndarray, k1: np.ndarray, k2:
     f = _mean_focal(c.k1, c.k2)
     thr = threshold_px / f
     try:
-        e_all, mask = cv2.findEssentialMat(c.x1, c.x2, np.eye(3), method=RANSAC_METHODS[ransac], prob=prob,
+        e_all, _ = cv2.findEssentialMat(c.x1, c.x2, np.eye(3), method=RANSAC_METHODS[ransac], prob=prob,
                                            threshold=thr, maxIters=max_iters)
     except cv2.error:
-        e_all, mask = None, None
+        e_all = None
     samp_med = float("inf")
     e = None
     if e_all is not None and e_all.shape[0] >= 3 and np.isfinite(e_all).all():

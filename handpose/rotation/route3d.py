@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from handpose.geometry import kabsch, mean_rotation, rotation_angle, wrist_align
-from handpose.rotation.so3 import EPS as _EPS, robust_mean_rotation
+from handpose.rotation.so3 import EPS as _EPS
+from handpose.rotation.so3 import robust_mean_rotation
 from handpose.skeleton import ROOT
 
 
