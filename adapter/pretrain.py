@@ -5,8 +5,8 @@
 Supervised DetNet loss, Adam (lr 1e-3, the paper's), linear warm-up then cosine decay,
 augmentation (adapter.augment). `--precision auto` (the default) keeps fp32 on a CPU without
 native bf16 (there bf16 autocast is emulated and several times slower) and times both on the
-first batch where bf16 is native (on AMX it measured the same loss per step at 2.2x the speed
-of fp32: README, bench.bench_precision); `--compile` compiles the step's forward and loss
+first batch where bf16 is native (measured: bench/results/precision.json, from
+bench.bench_precision); `--compile` compiles the step's forward and loss
 (adapter.runtime; bench.bench_train_step measures both); `--device cuda` trains on a GPU.
 The crops are decoded once into memory (20k crops = 1 GB as uint8).
 Checkpoints (`last.pt`) carry the full configuration and the optimiser, scheduler and

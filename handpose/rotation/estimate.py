@@ -186,7 +186,7 @@ def _prediction(chosen: str, comb, n_covisible: int, ok: bool) -> dict[str, Any]
         lean = not error_quantile_deg(comb.cov_data) <= LEAN_RATIO * error_quantile_deg(comb.cov)
         if lean:
             notes.append(f"the images alone fix R only to {pred_2d:.1f} deg (a narrow or weak pair): the 3D "
-                         f"estimate, biased 15-35 deg per view on real estimators, decides the rest")
+                         f"estimate, biased per view on real estimators, decides the rest")
         if comb.ambiguity_deg > 0:
             notes.append(f"another minimum {comb.ambiguity_deg:.1f} deg away fits the images as well")
         out |= dict(predicted_error_deg=pred, predicted_error_2d_deg=pred_2d, leans_on_3d=bool(lean),

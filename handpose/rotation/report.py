@@ -35,8 +35,8 @@ class RotationReport:
     ok: the returned R passed its route's checks. Quality figures a caller can threshold
     (see `acceptable`): inlier_ratio, median_sampson_px (of the combined fit when it ran,
     else of RANSAC); angle_2d_3d_deg, angle_combined_3d_deg
-    (a gross disagreement flags a failure; the 3D estimate itself is often 15-35 deg off on
-    real cameras); spread_3d_deg (frame-to-frame disagreement of the 3D route);
+    (a gross disagreement flags a failure; the 3D estimate itself is biased on real cameras,
+    docs/results/README.md "Relative rotation on real cameras"); spread_3d_deg (frame-to-frame disagreement of the 3D route);
     parallax_px (near 0: zero baseline), homography_px (near 0: near-planar points).
     translation_dir: unit t of x2 = R @ x1 + t (combined route). time_offset: fitted capture
     delay of view 2 in frame-time units (only with frame_times).
@@ -91,8 +91,8 @@ class RotationReport:
         DEFAULT_MAX_DEG): not refused, its route's checks passed, and the predicted error
         (which covers the true one for >= 90 % of pairs) within max_deg. Image-based results
         must also keep the old sanity checks: enough inliers, a small epipolar error, and no
-        gross disagreement with the 3D estimate (itself biased by up to ~35 deg on real
-        cameras, hence the loose default)."""
+        gross disagreement with the 3D estimate (itself biased by tens of degrees on real cameras,
+        docs/results/README.md, hence the loose default)."""
         limit = DEFAULT_MAX_DEG if max_deg is None else float(max_deg)
         if not self.ok or self.refused or not self.predicted_error_deg <= limit:
             return False

@@ -1,8 +1,8 @@
 """The 3D route (the paper's, no camera parameters): per-frame Kabsch on wrist-aligned joints,
 then a robust confidence-weighted mean on SO(3), beside a one-shot weighted Kabsch.
 
-Its accuracy is bounded by the estimator's per-view bias: on real MediaPipe output a fixed
-per-camera tilt of 18-36 degrees that no averaging removes.
+Its accuracy is bounded by the estimator's per-view bias: on real cameras a fixed per-camera
+tilt that no averaging removes (measured: docs/results/README.md, "Relative rotation on real cameras").
 """
 
 from __future__ import annotations
