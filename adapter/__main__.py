@@ -21,7 +21,7 @@ COMMANDS = {
     "worker": ("adapter.worker", "re-adaptation jobs: claim one from the job store, adapt, export, check"),
     "check": ("adapter.check", "the label-free check of a re-adapted model against the R-reinitialised baseline"),
     "readout": ("adapter.checkpoint", "set how a checkpoint's DetNet reads joints from its maps (weighted, argmax)"),
-    "export": ("adapter.export", "a model bundle: DetNet + R as one dual-view ONNX graph, parity-checked"),
+    "export": ("adapter.export.cli", "a model bundle: DetNet + R as one dual-view ONNX graph, parity-checked"),
 }
 
 

@@ -151,7 +151,7 @@ def synthetic_crops(rng: np.random.Generator, frames: int = 4, backgrounds: int 
     from adapter.data.backgrounds import background
     from adapter.data.loading import read_image
     from adapter.data.sensor import apply_sensor, sample_sensor
-    from adapter.export import generated_headset
+    from adapter.export.crops import generated_headset
 
     crops, hand = [], []
     with tempfile.TemporaryDirectory(prefix="s2dhand-presence-") as tmp:

@@ -115,7 +115,9 @@ def _run(store: JobStore, job: Job, spec: dict) -> str:
     from adapter.check import read_crop_affines, run_check, split_holdout
     from adapter.data.datasets import FolderPairDataset
     from adapter.check import parse_intrinsics
-    from adapter.export import data_parity_crops, make_bundle_id, project_source, write_bundle
+    from adapter.export.crops import data_parity_crops
+    from adapter.export.sources import project_source
+    from adapter.export.write import make_bundle_id, write_bundle
 
     pairs_dir, work = Path(spec["pairs_dir"]), Path(spec["work_dir"])
     base_dir = Path(spec["base_bundle_dir"])

@@ -64,7 +64,7 @@ def worker(kind: str, bundle: str, batches: list[int], seconds: float, options: 
         import torch
 
         from adapter.checkpoint import load_checkpoint
-        from adapter.export import DualViewGraph
+        from adapter.export.graph import DualViewGraph
         from handpose.bundle import read_manifest
 
         model, _ = load_checkpoint(Path(bundle) / "checkpoint.pt")
@@ -129,8 +129,10 @@ def bench_bundles(trunks: list[str], data: Path, calibration_pairs: int = 32) ->
     import torch
 
     from adapter.detnet import FAITHFUL, DetNet
-    from adapter.export import (calibration_crops, data_parity_crops, project_source, published_source,
-                                write_bundle)
+    from adapter.export.crops import data_parity_crops
+    from adapter.export.int8 import calibration_crops
+    from adapter.export.sources import project_source, published_source
+    from adapter.export.write import write_bundle
     from adapter.paths import BUNDLES_DIR, DEFAULT_CHECKPOINT
 
     WORK.mkdir(parents=True, exist_ok=True)

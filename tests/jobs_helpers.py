@@ -29,7 +29,7 @@ def export_synthetic_bundles(out: Path) -> Path:
     read-out (epipolar error 13.1 px against the baseline's 12.0, nothing better). The check and
     its rule are tested on their own (tests/test_jobs_check.py); these tests are about the job's life."""
     from adapter.checkpoint import set_readout
-    from adapter.export import main as export_main
+    from adapter.export.cli import main as export_main
 
     checkpoint = set_readout(REPO_ROOT / "models" / "pretrained" / "detnet_light.pt", "argmax",
                              out / "detnet_light_argmax.pt")

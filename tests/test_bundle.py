@@ -1,5 +1,5 @@
 """Model bundles: the shipped one passes parity, a changed one is refused, export writes
-complete folders only (handpose/bundle.py, adapter/export.py)."""
+complete folders only (handpose/bundle.py, adapter/export/)."""
 
 import json
 import shutil
@@ -11,9 +11,10 @@ import torch
 
 from adapter.checkpoint import load_checkpoint
 from adapter.detnet import FAITHFUL, DetNet
-from adapter.export import (ParityCrops, data_parity_crops, default_parity_crops, generated_headset,
-                            parity_report, project_source, published_source, run_session, torch_reference,
-                            write_bundle, _session)
+from adapter.export.crops import ParityCrops, data_parity_crops, default_parity_crops, generated_headset
+from adapter.export.parity import cpu_session, parity_report, run_session, torch_reference
+from adapter.export.sources import project_source, published_source
+from adapter.export.write import write_bundle
 from adapter.paths import BUNDLES_DIR, DEFAULT_CHECKPOINT
 from handpose.bundle import (CHECK, MANIFEST, SCHEMA_VERSION, BundleError, Manifest, manifest_sha256, read_check,
                              read_manifest, verify_bundle, write_check)
@@ -55,7 +56,7 @@ def test_shipped_bundle_parity_against_torch():
     model, _ = load_checkpoint(shipped() / "checkpoint.pt")
     m = read_manifest(shipped())
     crops = default_parity_crops(frames=2)
-    rep = parity_report(torch_reference(model, m.rotation, crops), run_session(_session(shipped() / "model.onnx"), crops))
+    rep = parity_report(torch_reference(model, m.rotation, crops), run_session(cpu_session(shipped() / "model.onnx"), crops))
     assert rep["ok"], rep
     assert rep["max_abs"] < 1e-3 and rep["unexplained_flips"] == 0
     assert rep["fused_pairs_compared"] >= len(crops) // 2
@@ -190,7 +191,7 @@ def test_export_of_an_adapted_checkpoint_carries_its_rotation_and_passes_parity(
 
 @pytest.mark.slow
 def test_export_refuses_a_failing_parity_and_writes_nothing(tmp_path: Path, monkeypatch):
-    import adapter.export as export
+    import adapter.export.write as export
 
     real = export.torch_reference
 
@@ -240,7 +241,7 @@ def test_export_of_a_published_checkpoint_with_estimated_rotation(tmp_path: Path
 
 @pytest.mark.slow
 def test_int8_export_is_calibrated_on_headset_crops_and_states_its_change(tmp_path: Path):
-    from adapter.export import calibration_crops
+    from adapter.export.int8 import calibration_crops
 
     data = generated_headset(tmp_path / "h", frames=4, split="adapt")
     src = project_source(DEFAULT_CHECKPOINT, "stb", "identity")
@@ -269,7 +270,7 @@ def test_export_command_errors_are_one_line(tmp_path: Path, args, expect):
     import sys
 
     root = Path(__file__).resolve().parent.parent
-    res = subprocess.run([sys.executable, "-m", "adapter.export", *args, "--out", str(tmp_path / "b")], cwd=root,
+    res = subprocess.run([sys.executable, "-m", "adapter", "export", *args, "--out", str(tmp_path / "b")], cwd=root,
                          capture_output=True, text=True)
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()

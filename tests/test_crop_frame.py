@@ -171,7 +171,7 @@ def test_ray_frame_adaptation_relates_the_views_in_the_cameras(headset, random_m
 def test_ray_frame_needs_crop_geometry_and_a_ray_model_is_not_exported(headset, random_model, tmp_path):
     from adapter.adapt import AdaptConfig, adapt
     from adapter.errors import ConfigError
-    from adapter.export import project_source
+    from adapter.export.sources import project_source
     from handpose.bundle import BundleError
 
     folder = tmp_path / "pairs"

@@ -154,7 +154,7 @@ def test_engine_mono_m_equals_adapter_evaluate_on_the_same_crops(engine, torch_m
     """`adapter evaluate`'s torch predictions against the engine's on a headset test split made now."""
     from adapter.data.datasets import SingleViewDataset
     from adapter.evaluate import CameraPredictions, evaluate_pair, predict_split
-    from adapter.export import generated_headset
+    from adapter.export.crops import generated_headset
 
     model, bone = torch_model
     root = generated_headset(tmp_path / "h", frames=3, split="test")
