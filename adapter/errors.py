@@ -3,7 +3,9 @@ as opposed to a bug. `python -m adapter` turns every one of them into one line
 `error: ...` on stderr and exit status 1 (adapter/__main__.py); anything else keeps its
 traceback. Messages name the file or setting and say what to do.
 
-The data loaders' `DataError` (adapter.data) is an AdapterError too."""
+The data loaders' `DataError` (adapter.data) is an AdapterError too, and so is a model
+bundle's `BundleError` at the command line (handpose.bundle: the shared, torch-free side
+cannot derive from this module)."""
 
 from __future__ import annotations
 
@@ -24,6 +26,16 @@ class StaleStateError(AdapterError):
     """A resumable state in --out that was made from another pre-trained model or config."""
 
 
+class RigError(AdapterError):
+    """A rig file that is missing or does not follow the schema (adapter.data.rig); the
+    message names it."""
+
+
+class PlacementError(AdapterError):
+    """No placement of the synthetic hand inside every camera's view was found
+    (adapter.data.scenes): the rig's cameras do not look at the hand's working volume."""
+
+
 class TrainingError(AdapterError, FloatingPointError):
     """A run that cannot go on: non-finite predictions, or an epoch without one finite step.
     The last saved state is named in the message."""
@@ -31,5 +43,8 @@ class TrainingError(AdapterError, FloatingPointError):
 
 def user_errors() -> tuple[type[Exception], ...]:
     """The exception types the command line reports as one line (the loaders' DataError
-    among them: it is an AdapterError)."""
-    return (AdapterError,)
+    among them: it is an AdapterError; and handpose.bundle.BundleError, a bundle that
+    cannot be written or read)."""
+    from handpose.bundle import BundleError
+
+    return (AdapterError, BundleError)

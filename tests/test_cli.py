@@ -68,6 +68,21 @@ def test_a_setting_out_of_range_is_one_line_before_any_work(tmp_path, capsys):
     assert "3 pairs is less than one batch of 4" in _one_error_line(capsys) and not run.exists()
 
 
+@pytest.mark.parametrize("body,expect", [
+    ("from adapter.data.rig import load_rig\n    load_rig('no/such_rig.json')", "rig file not found: no/such_rig.json"),
+    ("from adapter.errors import PlacementError\n    raise PlacementError('no placement\\nfits')",
+     "no placement fits"),
+    ("from adapter.export.sources import read_rotation\n    read_rotation('no/r.json')", "rotation file not found"),
+])
+def test_rig_placement_and_bundle_errors_are_one_line(tmp_path, monkeypatch, capsys, body, expect):
+    module = "failing_" + tmp_path.name  # one module name per case: imported modules are cached
+    (tmp_path / f"{module}.py").write_text(f"def main(argv):\n    {body}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(COMMANDS, "failing", (module, "a command whose input is wrong"))
+    assert adapter_cli(["failing"]) == 1
+    assert expect in _one_error_line(capsys)
+
+
 def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
     (tmp_path / "buggy_command.py").write_text("def main(argv):\n    return {}['missing']\n")
     monkeypatch.syspath_prepend(str(tmp_path))

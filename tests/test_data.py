@@ -13,7 +13,8 @@ from adapter.data.__main__ import main as cli
 from adapter.data.crops import crop_intrinsics
 from adapter.data.hand_surface import hand_primitives, occlusion
 from adapter.data.raycast import Primitives, raycast
-from adapter.data.rig import RigError, load_rig, parse_rig
+from adapter.data.rig import load_rig, parse_rig
+from adapter.errors import RigError
 from handpose.crop import apply_affine
 from handpose.geometry import rotation_angle, wrist_align
 

@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .rig import RigError
+    from adapter.errors import RigError
 
     try:
         if args.command == "synth":

@@ -35,11 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from adapter.errors import RigError
 from handpose.geometry import axis_angle_to_matrix
-
-
-class RigError(ValueError):
-    """A rig file that is missing or does not follow the schema; the message names it."""
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from adapter.errors import PlacementError
 from handpose.geometry import axis_angle_to_matrix
 from handpose.skeleton import mirror_joints
 
@@ -24,10 +25,6 @@ from .rig import Rig, ypr_to_matrix
 from .shading import sample_appearance
 
 SOURCE_IMAGE_SIZE = (640, 480)
-
-
-class PlacementError(RuntimeError):
-    """No placement inside every camera's view was found."""
 
 
 def _in_view(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,

@@ -24,9 +24,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from adapter.errors import PlacementError
+
 from .render import View, render_view
 from .rig import Rig, load_rig, parse_rig
-from .scenes import PlacementError, sample_headset_scene, sample_source_scene
+from .scenes import sample_headset_scene, sample_source_scene
 
 GENERATOR_VERSION = "1.0.0"
 DOMAINS = ("source", "headset")
