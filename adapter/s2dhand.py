@@ -24,10 +24,12 @@ and tested equal to `handpose.geometry.kabsch`.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import numpy as np
 import torch
 
+from adapter.lbfgs import lbfgs_minimise
 from handpose.geometry import bone_length, fuse, kabsch, matrix_to_quaternion, mean_rotation, wrist_align
 from handpose.rotation import robust_mean_rotation
 from handpose.skeleton import REFERENCE_BONE
@@ -342,6 +344,23 @@ def _determined(x: torch.Tensor, batch: int, center: bool) -> torch.Tensor:
     return (lam[:, -1] - lam[:, -2]) > 1e-6 * lam.abs().amax(-1).clamp(min=_EPS)
 
 
+def _refinement_objective(x: torch.Tensor, q0: torch.Tensor, x0: torch.Tensor, lam: float, center: bool
+                          ) -> torch.Tensor:
+    """`rotation_refine`'s objective on x (B, 2 * 20 * 3), both views' joints but the wrist (kept
+    at the origin) in units of each view's RMS joint radius: ||R - rot(J1, J2)||_F^2 with R
+    given as its quaternion q0 (B, 4), plus lam * the mean squared displacement from x0. (B,)"""
+    batch = x.shape[0]
+    n_free = x.shape[1] // 6
+    x = x.view(batch, 2 * n_free, 3)
+    zero_root = torch.zeros(batch, 1, 3, dtype=torch.float64)
+    p1 = torch.cat([zero_root, x[:, :n_free]], 1)
+    p2 = torch.cat([zero_root, x[:, n_free:]], 1)
+    f = _frobenius_sq(_rot_quaternion(p1, p2, center=center), q0)
+    if lam:
+        f = f + lam * ((x.view(batch, -1) - x0) ** 2).sum(-1) / (2 * n_free)
+    return f
+
+
 def rotation_refine(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, iters: int = 20,
                     lam: float = 0.0, center: bool = True, history: int = 10
                     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -349,12 +368,12 @@ def rotation_refine(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, iters: 
     started from the teacher's (j1, j2). R maps view 1 to view 2 (x2 = R @ x1, rows
     J2 ≈ J1 @ R.T); (3, 3) or (B, 3, 3).
 
-    j1, j2: (B, 21, 3) root-relative, any unit. The whole batch is refined at once: a batched
-    L-BFGS (the paper's quasi-Newton method) with its own memory, step and Armijo
-    backtracking line search per pair (the objective is separable, so pairs never share a
-    step), `iters` iterations at most, on ||R - rot||_F^2 (same minimisers, smooth at 0) with
-    exact gradients by autograd through `rot`. The wrist stays at the origin (outputs stay
-    root-relative); each view is optimised in units of its RMS joint radius (unit-free).
+    j1, j2: (B, 21, 3) root-relative, any unit. The whole batch is refined at once by the
+    paper's quasi-Newton method, a batched L-BFGS (adapter.lbfgs: per pair its own memory,
+    step and line search; the objective is separable), `iters` iterations at most, on
+    ||R - rot||_F^2 (same minimisers, smooth at 0) with exact gradients by autograd through
+    `rot`. The wrist stays at the origin (outputs stay root-relative); each view is optimised
+    in units of its RMS joint radius (unit-free).
 
     The objective is scale-invariant and has 3 degrees of freedom against 120 unknowns, so
     its minimisers form a large set; what keeps the labels near the teacher's prediction is
@@ -376,97 +395,12 @@ def rotation_refine(j1: torch.Tensor, j2: torch.Tensor, r: torch.Tensor, iters: 
     x0 = torch.as_tensor(np.concatenate([(a / radius[:, 0, None, None])[:, 1:],
                                          (b / radius[:, 1, None, None])[:, 1:]], 1).reshape(batch, -1))
     q0 = _target_quaternion(r, batch)
-    zero_root = torch.zeros(batch, 1, 3, dtype=torch.float64)
-    n_free = x0.shape[1] // 6
-
-    def objective(x: torch.Tensor) -> torch.Tensor:
-        x = x.view(batch, 2 * n_free, 3)
-        p1 = torch.cat([zero_root, x[:, :n_free]], 1)
-        p2 = torch.cat([zero_root, x[:, n_free:]], 1)
-        f = _frobenius_sq(_rot_quaternion(p1, p2, center=center), q0)
-        if lam:
-            f = f + lam * ((x.view(batch, -1) - x0) ** 2).sum(-1) / (2 * n_free)
-        return f
-
-    def value_and_grad(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with torch.enable_grad():
-            x = x.detach().requires_grad_(True)
-            f = objective(x)
-            (g,) = torch.autograd.grad(f.sum(), x)
-        return f.detach(), g
-
-    x = x0.clone()
-    f, g = value_and_grad(x)
-    best_x, best_f, f_start = x.clone(), f.clone(), f.clone()
-    active = (f > ftol) & torch.isfinite(f) & torch.isfinite(g).all(-1) & _determined(x0, batch, center)
-    mem_s: list[torch.Tensor] = []
-    mem_y: list[torch.Tensor] = []
-    mem_rho: list[torch.Tensor] = []
-    gamma = torch.zeros(batch, dtype=torch.float64)  # H0 = gamma I; 0 until a curvature pair exists
-    for _ in range(iters):
-        if not bool(active.any()):
-            break
-        # Two-loop recursion, per pair; a rejected curvature pair is stored with rho = 0,
-        # which makes it a no-op for that pair.
-        d = -g
-        alphas = []
-        for s_k, y_k, rho_k in zip(reversed(mem_s), reversed(mem_y), reversed(mem_rho)):
-            alpha = rho_k * (s_k * d).sum(-1)
-            d = d - alpha[:, None] * y_k
-            alphas.append(alpha)
-        gg = (g * g).sum(-1)
-        # No curvature yet: the step along -g that zeroes the linearised residual sqrt(f),
-        # 2 f / |g|^2 (the trust cap below bounds it).
-        first = 2.0 * f / gg.clamp(min=1e-300)
-        d = d * torch.where(gamma > 0, gamma, first)[:, None]
-        for s_k, y_k, rho_k, alpha in zip(mem_s, mem_y, mem_rho, reversed(alphas)):
-            beta = rho_k * (y_k * d).sum(-1)
-            d = d + (alpha - beta)[:, None] * s_k
-        slope = (g * d).sum(-1)
-        bad = ~(slope < 0) | ~torch.isfinite(slope)
-        d = torch.where(bad[:, None], -first[:, None] * g, d)
-        # A trust cap: no step longer than a quarter of the RMS joint radius (ordinary
-        # steps are a few hundredths; the cap only tames near-degenerate pairs).
-        length = d.norm(dim=-1, keepdim=True)
-        d = d * torch.clamp(0.25 / length.clamp(min=1e-300), max=1.0)
-        slope = (g * d).sum(-1)
-        d = torch.where(active[:, None], d, torch.zeros_like(d))
-        # Armijo backtracking, per pair.
-        t = torch.ones(batch, dtype=torch.float64)
-        accepted = torch.zeros(batch, dtype=torch.bool)
-        x_new = x.clone()
-        with torch.no_grad():
-            for _ls in range(20):
-                trial = x + t[:, None] * d
-                f_trial = objective(trial)
-                ok = active & ~accepted & torch.isfinite(f_trial) & (f_trial <= f + 1e-4 * t * slope) & (f_trial < f)
-                x_new = torch.where(ok[:, None], trial, x_new)
-                accepted |= ok
-                if bool((accepted | ~active).all()):
-                    break
-                t = torch.where(accepted, t, 0.5 * t)
-        f_new, g_new = value_and_grad(x_new)
-        s_k, y_k = x_new - x, g_new - g
-        sy = (s_k * y_k).sum(-1)
-        yy = (y_k * y_k).sum(-1)
-        curv = accepted & (sy > 1e-12 * (s_k * s_k).sum(-1).sqrt() * yy.sqrt()) & torch.isfinite(g_new).all(-1)
-        mem_s.append(torch.where(curv[:, None], s_k, torch.zeros_like(s_k)))
-        mem_y.append(torch.where(curv[:, None], y_k, torch.zeros_like(y_k)))
-        mem_rho.append(torch.where(curv, 1.0 / torch.where(curv, sy, torch.ones_like(sy)), torch.zeros_like(sy)))
-        if len(mem_s) > history:
-            mem_s.pop(0), mem_y.pop(0), mem_rho.pop(0)
-        gamma = torch.where(curv, sy / yy.clamp(min=1e-300), gamma)
-        finite = torch.isfinite(f_new) & torch.isfinite(g_new).all(-1)
-        keep = accepted & finite
-        x = torch.where(keep[:, None], x_new, x)
-        f = torch.where(keep, f_new, f)
-        g = torch.where(keep[:, None], g_new, g)
-        better = keep & (f < best_f)
-        best_x = torch.where(better[:, None], x, best_x)
-        best_f = torch.where(better, f, best_f)
-        active = active & keep & (f > ftol)
-
-    y = best_x.view(batch, 2, n_free, 3).numpy()
+    objective = partial(_refinement_objective, q0=q0, x0=x0, lam=lam, center=center)
+    # No step longer than a quarter of the RMS joint radius (ordinary steps are a few
+    # hundredths; the cap only tames near-degenerate pairs).
+    best_x, best_f, f_start = lbfgs_minimise(objective, x0, iters, ftol=ftol, history=history, max_step=0.25,
+                                             eligible=_determined(x0, batch, center))
+    y = best_x.view(batch, 2, -1, 3).numpy()
     y1 = np.concatenate([np.zeros((batch, 1, 3)), y[:, 0]], 1) * radius[:, 0, None, None]
     y2 = np.concatenate([np.zeros((batch, 1, 3)), y[:, 1]], 1) * radius[:, 1, None, None]
     # Pairs never improved get their input back bit for bit (not via the radius round trip).
