@@ -29,41 +29,35 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import numpy as np
 import torch
 
 from adapter import s2dhand
-from adapter.checkpoint import file_sha256, load_checkpoint, read_checkpoint, save_checkpoint
+from adapter.checkpoint import (ADAPT_SETTINGS_ADDED, completed_record, file_sha256, load_checkpoint,
+                               read_checkpoint, save_checkpoint, settings_differ)
 from adapter.cli import parse_resumable, setting
 from adapter.data.pairs import MAX_SKIPPED
 from adapter.detnet import DetNet
 from adapter.errors import ConfigError, StaleStateError, TrainingError
-from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, cell_gaussians, make_targets
+from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, make_targets
 from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
-from adapter.runtime import PRECISIONS, autocast, choose_precision, legacy_precision, maybe_compile, \
-    precision_trial, resolve_device, resumed_precision, step_loss
+from adapter.runtime import PRECISIONS, PrecisionChoice, choose_precision, maybe_compile, precision_trial, \
+    resolve_device, resumed_precision, step_loss
+from adapter.teacher import (WEIGHTS_3D, TeacherView, check_weight_3d, ema_update, in_camera, initial_rotation_from,
+                             target_weights, teacher_predict, to_ray)
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch
+from handpose.bundle import json_safe
 from handpose.crop import LABEL_FRAMES
 from handpose.geometry import rotation_angle
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM
 
 __all__ = ["AdaptConfig", "StaleStateError", "PairSet", "TeacherView", "LabelFn", "adapt", "load_pairs",
-           "open_pairs", "paper_labels", "config_record", "stored_config", "check_resumable",
-           "target_weights", "WEIGHTS_3D", "main"]
-
-WEIGHTS_3D = ("teacher", "peak", "label")
-
-
-def check_weight_3d(kind: str) -> str:
-    """`kind` if it is one of WEIGHTS_3D, else a ConfigError naming the choices."""
-    if kind not in WEIGHTS_3D:
-        raise ConfigError(f"weight_3d must be one of {WEIGHTS_3D}, got {kind!r}")
-    return kind
-
+           "open_pairs", "paper_labels", "config_record", "stored_config", "check_resumable", "main"]
 
 @dataclass(frozen=True)
 class AdaptConfig:
@@ -147,33 +141,15 @@ def config_record(cfg: AdaptConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg), default=str))
 
 
-# Settings added after runs were first recorded; their defaults are how every run behaved before.
-_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn", "save_every",
-          "max_skipped", "device", "compile", "threads", "frame", "loss_readout")
-_BEFORE_ADDED = {k: v for k, v in config_record(AdaptConfig()).items() if k in _ADDED}
 # Settings that change how long a run goes or how often it saves, not what it computes.
 _RUN_LENGTH = ("epochs", "stop_after", "save_every")
-# Settings that change where and how fast a run computes, not what: a run may resume elsewhere.
-_HOW_RUN = ("device", "compile", "threads")
 
 
 def stored_config(record: dict) -> dict:
     """A stored config record, completed with the settings added since it was written (as
-    those runs behaved; the old `bf16` bool as its `precision`), so it compares equal to the
-    same run's fresh record."""
-    return {**_BEFORE_ADDED, **legacy_precision(record)}
-
-
-def settings_differ(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """The settings in which a stored config record (stored_config'd) and a wanted one
-    differ, less `ignore` and where the run is computed (_HOW_RUN). A wanted precision
-    "auto" matches any stored one: the stored run's choice is what auto resumes with."""
-    skip = set(ignore) | set(_HOW_RUN)
-    stored = {k: v for k, v in stored.items() if k not in skip}
-    wanted = {k: v for k, v in wanted.items() if k not in skip}
-    if wanted.get("precision") == "auto" and "precision" in stored:
-        wanted["precision"] = stored["precision"]
-    return sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
+    those runs behaved; the old `bf16` bool as its `precision`: adapter.checkpoint), so it
+    compares equal to the same run's fresh record."""
+    return completed_record(record, config_record(AdaptConfig()), ADAPT_SETTINGS_ADDED)
 
 
 def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Path) -> None:
@@ -188,95 +164,6 @@ def check_resumable(state: dict, cfg: AdaptConfig, source_sha256: str, path: Pat
     if diff:
         raise StaleStateError(f"{path} was made with other settings ({', '.join(diff)}); "
                               "delete it or choose another --out")
-
-
-class TeacherView(NamedTuple):
-    """The teacher on one view: wrist-aligned scale-free joints (B, 21, 3), confidences
-    (B, 21), heatmaps (B, 21, S, S), heatmap peaks (B, 21, 2) in cells (col, row)."""
-
-    joints: torch.Tensor
-    confidence: torch.Tensor
-    heatmaps: torch.Tensor
-    peaks: torch.Tensor
-
-
-@torch.no_grad()
-def teacher_predict(model: DetNet, x: torch.Tensor, precision: str = "fp32",
-                    device: torch.device = torch.device("cpu")) -> TeacherView:
-    """The teacher on a batch x (B, 3, 128, 128) (moved to the model's `device`), under the
-    precision's autocast; the view comes back on the CPU in fp32, where the pseudo-labels
-    are made."""
-    with autocast(device, precision):
-        out = model(x.to(device).contiguous(memory_format=torch.channels_last))
-    joints = out.joints.float().cpu()
-    return TeacherView(joints - joints[:, :1], out.confidence.float().cpu(), out.heatmaps.float().cpu(),
-                       out.peaks.float().cpu())
-
-
-def target_weights(kind: str, own: TeacherView, other: TeacherView) -> torch.Tensor | None:
-    """Where one view's delta / location targets count, (B, 21, S, S), or None for the
-    teacher's heatmaps (the paper's H*, `kind="teacher"`).
-
-    The paper weights D* and L* by the teacher's heatmap of the same view, so a joint counts
-    about as its confidence squared; but a joint the view is unsure of is exactly one whose
-    pseudo-label came from the other view and improved (measured in
-    docs/results/diagnostics/label_quality_by_confidence.py: in the top confidence quartile
-    the labels are no better than the teacher, in the bottom one 5 mm better). "peak" counts
-    every joint alike with a unit Gaussian at the teacher's peak, as pre-training counts every
-    labelled joint; "label" scales that Gaussian by max(conf own, conf other), the confidence
-    of the view a beta = inf label was taken from. Heatmap targets stay the teacher's.
-    Measured on one reduced in-domain cell, "peak" changed nothing (README, S2DHand)."""
-    if check_weight_3d(kind) == "teacher":
-        return None
-    unit = cell_gaussians(own.peaks)
-    if kind == "peak":
-        return unit
-    return unit * torch.maximum(own.confidence, other.confidence)[..., None, None]  # "label"
-
-
-def in_camera(view: TeacherView, rays: torch.Tensor) -> TeacherView:
-    """A view whose joints are in its crops' ray frames, with them rotated to the camera:
-    rays (B, 3, 3) the crops' camera -> ray rotations (rows: J_cam = J_ray @ R). The wrist
-    stays at the origin; confidences, heatmaps and peaks are 2D and unchanged."""
-    return view._replace(joints=view.joints @ rays.to(view.joints.dtype))
-
-
-def to_ray(joints: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
-    """Camera-frame joints (B, 21, 3) into the crops' ray frames (J_ray = J_cam @ R.T)."""
-    return joints @ rays.to(joints.dtype).transpose(-1, -2)
-
-
-def json_number(x: torch.Tensor) -> float | None:
-    """A scalar for the JSON log: None (null) where it is inf or NaN, which strict JSON lacks."""
-    v = float(x.detach())
-    return v if math.isfinite(v) else None
-
-
-@torch.no_grad()
-def initial_rotation_from(model: DetNet, pairs: PairSet, n: int, precision: str = "fp32", batch: int = 64,
-                          device: torch.device = torch.device("cpu"), frame: str = "camera") -> torch.Tensor:
-    """Paper step "Initialisation": R0 = mean over the first n pairs of rot(J̄1_i, J̄2_i)
-    (frame "ray": the joints first rotated from the crops' ray frames to the cameras)."""
-    j1s, j2s = [], []
-    for start in range(0, min(n, len(pairs)), batch):
-        idx = torch.arange(start, min(start + batch, n, len(pairs)))
-        x1, x2 = pairs.batch(idx)
-        v1, v2 = teacher_predict(model, x1, precision, device), teacher_predict(model, x2, precision, device)
-        if frame == "ray":
-            v1, v2 = in_camera(v1, pairs.rays[idx, 0]), in_camera(v2, pairs.rays[idx, 1])
-        j1s.append(v1.joints)
-        j2s.append(v2.joints)
-    return s2dhand.initial_rotation(torch.cat(j1s), torch.cat(j2s))
-
-
-@torch.no_grad()
-def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, momentum: float) -> None:
-    """θ̄ <- m θ̄ + (1 - m) θ for parameters; BatchNorm statistics follow the same average."""
-    for t, s in zip(teacher.state_dict().values(), student.state_dict().values()):
-        if t.dtype.is_floating_point:
-            t.mul_(momentum).add_(s, alpha=1.0 - momentum)
-        else:
-            t.copy_(s)
 
 
 LabelFn = Callable[[torch.Tensor, TeacherView, TeacherView, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -324,6 +211,151 @@ def freeze_batchnorm(model: torch.nn.Module) -> None:
             m.eval()
 
 
+@dataclass
+class AdaptState:
+    """An adaptation in progress, what the steps change and a save writes: the student θ and
+    its optimiser, the teacher θ̄, R and R0 (3, 3) float64 (x2 = R @ x1), the epochs' history,
+    the steps' log, and where the run goes on (epoch, step) after `elapsed` training seconds."""
+
+    student: DetNet
+    teacher: DetNet
+    optimizer: torch.optim.Optimizer
+    rotation: torch.Tensor
+    rotation0: torch.Tensor
+    history: list[dict] = field(default_factory=list)
+    steps_log: list[dict] = field(default_factory=list)
+    epoch: int = 0
+    step: int = 0
+    elapsed: float = 0.0
+
+
+@dataclass(frozen=True)
+class AdaptRun:
+    """What every step of one adaptation uses unchanged: the config, the pairs, the
+    pseudo-label function, the student's forward and loss (`forward(x, targets)`, compiled
+    with --compile), the device and precision, the pre-trained file's sha256, the reference
+    bone in mm, the resumable state's path and the per-step callback."""
+
+    cfg: AdaptConfig
+    pairs: PairSet
+    labels: LabelFn
+    forward: Callable[[torch.Tensor, Targets], LossTerms]
+    device: torch.device
+    choice: PrecisionChoice
+    source_sha256: str
+    bone_mm: float
+    last: Path
+    on_step: Callable[[dict], None] | None = None
+
+
+def resumed_state(last: Path, cfg: AdaptConfig, source_sha256: str, student: DetNet, teacher: DetNet,
+                  optimizer: torch.optim.Optimizer) -> tuple[AdaptState, PrecisionChoice]:
+    """The state saved in `last`, loaded into the models and the optimiser, and the precision
+    it trained with; a StaleStateError where it is not this run (check_resumable)."""
+    saved = read_checkpoint(last)
+    check_resumable(saved, cfg, source_sha256, last)
+    student.load_state_dict(saved["state_dict"])
+    teacher.load_state_dict(saved["teacher"])
+    optimizer.load_state_dict(saved["optimizer"])
+    state = AdaptState(student, teacher, optimizer, saved["rotation"].double(), saved["rotation0"].double(),
+                       saved["history"], saved["steps_log"], saved["epoch"], saved["step"], saved["elapsed_s"])
+    choice = resumed_precision(saved, stored_config(saved["adapt_config"])["precision"])
+    print(f"resuming from {last}: epoch {state.epoch}, step {state.step}")
+    return state, choice
+
+
+def initial_state(cfg: AdaptConfig, student: DetNet, teacher: DetNet, optimizer: torch.optim.Optimizer,
+                  pairs: PairSet, device: torch.device, initial_rotation: np.ndarray | torch.Tensor | None
+                  ) -> tuple[AdaptState, PrecisionChoice]:
+    """A new run: the precision chosen (runtime.choose_precision, on the first batch) and the
+    paper's initialisation step, R0 from the teacher on the first n_init pairs (or the R0 given)."""
+    choice = choose_precision(cfg.precision, device, lambda: precision_trial(
+        student, lambda m, p: first_batch_loss(cfg, teacher, m, pairs, p, device), device))
+    if initial_rotation is not None:
+        r0 = torch.as_tensor(np.asarray(initial_rotation), dtype=torch.float64)
+        print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
+    else:
+        t0 = time.perf_counter()
+        r0 = initial_rotation_from(teacher, pairs, cfg.n_init, choice.precision, device=device,
+                                   frame=cfg.frame).double()
+        print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
+              f"({time.perf_counter() - t0:.1f} s)")
+    return AdaptState(student, teacher, optimizer, r0.clone(), r0), choice
+
+
+def adaptation_step(run: AdaptRun, state: AdaptState, epoch: int, step: int, index: torch.Tensor) -> dict:
+    """One step of Fig. 3 on the pairs `index` (B,): steps 1-5 of the module docstring. Logs
+    the step in state.steps_log (skipped, nothing updated, where the loss or a gradient is
+    not finite) and returns the progress bar's fields."""
+    cfg, pairs, ray = run.cfg, run.pairs, run.cfg.frame == "ray"
+    x1, x2 = pairs.batch(index)
+    # 1. teacher predicts both views
+    v1 = teacher_predict(state.teacher, x1, run.choice.precision, run.device)
+    v2 = teacher_predict(state.teacher, x2, run.choice.precision, run.device)
+    j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
+    if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
+        raise TrainingError(f"the teacher's predictions are not finite at epoch {epoch}, step "
+                            f"{step}; {run.last} holds the last saved state")
+    # 2. pseudo-labels (ABM + RGR) with the current R; in the ray frame R relates the
+    # cameras, so the views are rotated to them first and the labels back to each crop
+    cam1, cam2 = (in_camera(v1, pairs.rays[index, 0]), in_camera(v2, pairs.rays[index, 1])) if ray else (v1, v2)
+    y1, y2 = run.labels(index, cam1, cam2, state.rotation)
+    if ray:
+        y1, y2 = to_ray(y1, pairs.rays[index, 0]), to_ray(y2, pairs.rays[index, 1])
+    r_batch = s2dhand.batch_rotation(cam1.joints.double(), cam2.joints.double())
+    w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
+    targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
+                           weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)
+    # 3. student step on both views
+    terms = run.forward(torch.cat([x1, x2]).to(run.device), targets_to(targets, run.device))
+    state.optimizer.zero_grad(set_to_none=True)
+    terms.total.backward()
+    # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
+    # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
+    grads = [q.grad for q in state.student.parameters() if q.grad is not None]
+    finite = bool(torch.isfinite(terms.total) & torch.isfinite(torch.nn.utils.get_total_norm(grads)))
+    if finite:
+        state.optimizer.step()
+        # 4. teacher EMA; 5. R EMA on SO(3)
+        ema_update(state.teacher, state.student, cfg.teacher_momentum)
+        state.rotation = s2dhand.update_rotation(state.rotation, r_batch, cfg.rotation_momentum).double()
+    shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * run.bone_mm
+    state.steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
+                            "loss": json_safe(float(terms.total.detach())),  # inf / NaN: null
+                            "heatmap": json_safe(float(terms.heatmap.detach())),
+                            "location": json_safe(float(terms.location.detach())),
+                            "pseudo_shift_mm": shift,
+                            "view1_weight": float((c1 > c2).float().mean()),
+                            "r_drift_deg": float(rotation_angle(state.rotation.numpy(), state.rotation0.numpy()))})
+    if run.on_step is not None:
+        run.on_step({**state.steps_log[-1], "steps_per_epoch": steps_per_epoch(len(pairs), cfg.batch_size, "pairs"),
+                     "epochs": cfg.epochs})
+    return {"loss": f"{float(terms.total.detach()):.3f}", "drift": f"{state.steps_log[-1]['r_drift_deg']:.2f}°"}
+
+
+def end_epoch(run: AdaptRun, state: AdaptState, epoch: int, seconds: float) -> None:
+    """The epoch's means of its finite steps into state.history; a TrainingError where it had none."""
+    epoch_steps = [s for s in state.steps_log if s["epoch"] == epoch]
+    ep = [s for s in epoch_steps if not s.get("skipped")]  # states from before skipping have no key
+    if not ep:
+        raise TrainingError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
+                            f"{run.last} holds the last saved state")
+    state.history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
+                          for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
+                          "r_drift_deg": ep[-1]["r_drift_deg"],
+                          "skipped_steps": len(epoch_steps) - len(ep)})
+
+
+def save_state(run: AdaptRun, state: AdaptState, epoch: int, step: int, elapsed: float) -> None:
+    """The resumable state (student, teacher, optimiser, R, R0, logs, config) to run.last,
+    to go on at (epoch, step)."""
+    save_checkpoint(run.last, state.student, teacher=state.teacher.state_dict(), optimizer=state.optimizer.state_dict(),
+                    rotation=state.rotation, rotation0=state.rotation0, epoch=epoch, step=step, history=state.history,
+                    steps_log=state.steps_log, elapsed_s=elapsed, reference_bone_mm=run.bone_mm,
+                    adapt_config=config_record(run.cfg), source_sha256=run.source_sha256,
+                    precision=run.choice.record())
+
+
 def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, *,
           initial_rotation: np.ndarray | torch.Tensor | None = None, labels: LabelFn | None = None,
           on_step: Callable[[dict], None] | None = None) -> dict:
@@ -352,7 +384,6 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
     student, payload = load_checkpoint(cfg.checkpoint)
     source_sha256 = file_sha256(cfg.checkpoint)
     bone_mm = float(payload.get("reference_bone_mm", DEFAULT_REFERENCE_BONE_MM))
-    labels = labels if labels is not None else paper_labels(cfg)
     student.to(device=device, memory_format=torch.channels_last)  # faster in fp32 and bf16 (runtime.step_loss)
     teacher = copy.deepcopy(student).eval()
     student.train()
@@ -360,106 +391,23 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
         freeze_batchnorm(student)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     last = out / "last.pt"
-    start_epoch, start_step, history, steps_log, elapsed = 0, 0, [], [], 0.0
     if resume and last.exists():
-        state = read_checkpoint(last)
-        check_resumable(state, cfg, source_sha256, last)
-        student.load_state_dict(state["state_dict"])
-        teacher.load_state_dict(state["teacher"])
-        opt.load_state_dict(state["optimizer"])
-        r, r0 = state["rotation"].double(), state["rotation0"].double()
-        start_epoch, start_step = state["epoch"], state["step"]
-        history, steps_log, elapsed = state["history"], state["steps_log"], state["elapsed_s"]
-        choice = resumed_precision(state, stored_config(state["adapt_config"])["precision"])
-        print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
+        state, choice = resumed_state(last, cfg, source_sha256, student, teacher, opt)
     else:
-        choice = choose_precision(cfg.precision, device, lambda: precision_trial(
-            student, lambda m, p: first_batch_loss(cfg, teacher, m, pairs, p, device), device))
-        if initial_rotation is not None:
-            r0 = torch.as_tensor(np.asarray(initial_rotation), dtype=torch.float64)
-            r = r0.clone()
-            print(f"initial R given: {rotation_angle(r0.numpy()):.1f}°")
-        else:
-            t0 = time.perf_counter()
-            r0 = initial_rotation_from(teacher, pairs, cfg.n_init, choice.precision, device=device,
-                                       frame=cfg.frame).double()
-            r = r0.clone()
-            print(f"initial R from {min(cfg.n_init, len(pairs))} pairs: {rotation_angle(r0.numpy()):.1f}° "
-                  f"({time.perf_counter() - t0:.1f} s)")
-    precision = choice.precision
+        state, choice = initial_state(cfg, student, teacher, opt, pairs, device, initial_rotation)
     out.mkdir(parents=True, exist_ok=True)
-
-    def forward(x: torch.Tensor, targets: Targets) -> LossTerms:
-        return step_loss(student, x, targets, device, precision, cfg.loss_weights)
-
-    forward = maybe_compile(forward, cfg.compile)
-
-    def save(epoch: int, step: int, elapsed: float) -> None:
-        save_checkpoint(last, student, teacher=teacher.state_dict(), optimizer=opt.state_dict(),
-                        rotation=r, rotation0=r0, epoch=epoch, step=step, history=history,
-                        steps_log=steps_log, elapsed_s=elapsed, reference_bone_mm=bone_mm,
-                        adapt_config=config_record(cfg), source_sha256=source_sha256, precision=choice.record())
-
-    def step_fn(epoch: int, step: int, index: torch.Tensor) -> dict:
-        nonlocal r
-        x1, x2 = pairs.batch(index)
-        # 1. teacher predicts both views
-        v1, v2 = teacher_predict(teacher, x1, precision, device), teacher_predict(teacher, x2, precision, device)
-        j1, c1, j2, c2 = v1.joints, v1.confidence, v2.joints, v2.confidence
-        if not all(bool(torch.isfinite(t).all()) for t in (j1, c1, j2, c2)):
-            raise TrainingError(f"the teacher's predictions are not finite at epoch {epoch}, step "
-                                f"{step}; {last} holds the last saved state")
-        # 2. pseudo-labels (ABM + RGR) with the current R; in the ray frame R relates the
-        # cameras, so the views are rotated to them first and the labels back to each crop
-        cam1, cam2 = (in_camera(v1, pairs.rays[index, 0]), in_camera(v2, pairs.rays[index, 1])) if ray else (v1, v2)
-        y1, y2 = labels(index, cam1, cam2, r)
-        if ray:
-            y1, y2 = to_ray(y1, pairs.rays[index, 0]), to_ray(y2, pairs.rays[index, 1])
-        r_batch = s2dhand.batch_rotation(cam1.joints.double(), cam2.joints.double())
-        w1, w2 = target_weights(cfg.weight_3d, v1, v2), target_weights(cfg.weight_3d, v2, v1)
-        targets = make_targets(torch.cat([y1, y2]), heatmaps=torch.cat([v1.heatmaps, v2.heatmaps]),
-                               weight=None if w1 is None else torch.cat([w1, w2]), bone_norm=cfg.bone_norm)
-        # 3. student step on both views
-        terms = forward(torch.cat([x1, x2]).to(device), targets_to(targets, device))
-        opt.zero_grad(set_to_none=True)
-        terms.total.backward()
-        # A step whose loss or gradient is not finite (bf16 overflow, a degenerate batch) is
-        # skipped and logged: one Adam step on inf / NaN would poison student, teacher and R.
-        grads = [q.grad for q in student.parameters() if q.grad is not None]
-        finite = bool(torch.isfinite(terms.total) & torch.isfinite(torch.nn.utils.get_total_norm(grads)))
-        if finite:
-            opt.step()
-            # 4. teacher EMA; 5. R EMA on SO(3)
-            ema_update(teacher, student, cfg.teacher_momentum)
-            r = s2dhand.update_rotation(r, r_batch, cfg.rotation_momentum).double()
-        shift = float(torch.cat([y1 - j1, y2 - j2]).norm(dim=-1).mean()) * bone_mm
-        steps_log.append({"epoch": epoch, "step": step, "skipped": not finite,
-                          "loss": json_number(terms.total),
-                          "heatmap": json_number(terms.heatmap),
-                          "location": json_number(terms.location),
-                          "pseudo_shift_mm": shift,
-                          "view1_weight": float((c1 > c2).float().mean()),
-                          "r_drift_deg": float(rotation_angle(r.numpy(), r0.numpy()))})
-        if on_step is not None:
-            on_step({**steps_log[-1], "steps_per_epoch": per_epoch, "epochs": cfg.epochs})
-        return {"loss": f"{float(terms.total.detach()):.3f}", "drift": f"{steps_log[-1]['r_drift_deg']:.2f}°"}
-
-    def end_epoch(epoch: int, seconds: float) -> None:
-        epoch_steps = [s for s in steps_log if s["epoch"] == epoch]
-        ep = [s for s in epoch_steps if not s.get("skipped")]  # states from before skipping have no key
-        if not ep:
-            raise TrainingError(f"no step of epoch {epoch + 1} had a finite loss and gradient; "
-                                f"{last} holds the last saved state")
-        history.append({"epoch": epoch + 1, **{k: float(np.mean([s[k] for s in ep]))
-                        for k in ("loss", "heatmap", "location", "pseudo_shift_mm")},
-                        "r_drift_deg": ep[-1]["r_drift_deg"],
-                        "skipped_steps": len(epoch_steps) - len(ep)})
-
+    forward = maybe_compile(partial(step_loss, student, device=device, precision=choice.precision,
+                                    weights=cfg.loss_weights), cfg.compile)
+    run = AdaptRun(cfg, pairs, labels if labels is not None else paper_labels(cfg), forward, device, choice,
+                   source_sha256, bone_mm, last, on_step)
     print(f"adapt: {len(pairs)} pairs {cfg.cams[0]}-{cfg.cams[1]}, {cfg.epochs} epochs x {per_epoch} "
           f"steps of {cfg.batch_size}, lr {cfg.lr}, alpha {cfg.alpha}, beta {cfg.beta}, "
-          f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}, {precision} ({choice.reason}), {device}, compile {cfg.compile}")
-    schedule = Schedule.of(cfg, len(pairs), start_epoch, start_step)
-    stopped, elapsed = run_epochs(schedule, step_fn, end_epoch, save, elapsed, last)
+          f"ABM {cfg.use_abm}, RGR {cfg.use_rgr}, {choice.precision} ({choice.reason}), {device}, "
+          f"compile {cfg.compile}")
+    schedule = Schedule.of(cfg, len(pairs), state.epoch, state.step)
+    stopped, elapsed = run_epochs(schedule, partial(adaptation_step, run, state), partial(end_epoch, run, state),
+                                  partial(save_state, run, state), state.elapsed, last)
+    r, r0, history = state.rotation, state.rotation0, state.history
     summary = {"config": config_record(cfg), "source_sha256": source_sha256, "pairs": len(pairs),
                "skipped_pairs": pairs.skipped,
                "history": history, "adapt_seconds": elapsed, "finished": not stopped,
@@ -473,7 +421,7 @@ def adapt(cfg: AdaptConfig, resume: bool = False, pairs: PairSet | None = None, 
                         adapt_config=summary["config"], source_sha256=source_sha256, history=history,
                         precision=choice.record())
         summary["checkpoint"] = str(final)
-    (out / "log.json").write_text(json.dumps({**summary, "steps": steps_log}, indent=2) + "\n")
+    (out / "log.json").write_text(json.dumps({**summary, "steps": state.steps_log}, indent=2) + "\n")
     if history:
         h = history[-1]
         print(f"summary: {len(history)} epochs on {len(pairs)} pairs, last loss {h['loss']:.3f}, "

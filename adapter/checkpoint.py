@@ -1,12 +1,15 @@
 """This project's own DetNet checkpoints: one file holding the weights and everything needed
 to rebuild and trust them (trunk configuration, reference bone length, training config and
 state for resuming). Files are written atomically (temporary file, then rename), so an
-interrupted save never leaves a half-written checkpoint behind."""
+interrupted save never leaves a half-written checkpoint behind. The config records that older
+runs stored are read here too: completed with the settings added since, so that a resumed or
+repeated run compares equal to its fresh record."""
 
 from __future__ import annotations
 
 import os
 from dataclasses import replace
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +20,8 @@ from adapter.errors import CheckpointError
 from handpose.bundle import file_sha256  # one hash for bundles and checkpoints (re-exported)
 
 __all__ = ["FORMAT", "CheckpointError", "file_sha256", "save_checkpoint", "read_checkpoint", "load_checkpoint",
-           "set_readout"]
+           "set_readout", "trained_frame", "legacy_precision", "completed_record", "settings_differ",
+           "ADAPT_SETTINGS_ADDED", "HOW_RUN"]
 
 FORMAT = "s2dhand-detnet/1"
 
@@ -74,6 +78,49 @@ def trained_frame(payload: dict) -> str:
     trained on camera-frame labels)."""
     adapted = (payload.get("adapt_config") or {}).get("frame")
     return adapted or (payload.get("pretrain_config") or {}).get("label_frame", "camera")
+
+
+# --------------------------------------------------------------------------- older records
+
+# adapter.adapt.AdaptConfig's settings added after runs were first recorded: a config record
+# without one ran as its default (completed_record).
+ADAPT_SETTINGS_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn",
+                        "save_every", "max_skipped", "device", "compile", "threads", "frame", "loss_readout")
+# Settings that change where and how fast a run computes, not what: a run may resume elsewhere.
+HOW_RUN = ("device", "compile", "threads")
+
+
+def legacy_precision(record: dict) -> dict:
+    """A stored config record with the old `bf16` bool (true: bf16 autocast, false: fp32)
+    as the `precision` setting that replaced it; other records come back unchanged."""
+    if "bf16" not in record:
+        return dict(record)
+    record = dict(record)
+    bf16 = record.pop("bf16")
+    record.setdefault("precision", "bf16" if bf16 else "fp32")
+    return record
+
+
+def completed_record(record: dict, defaults: dict, added: Iterable[str]) -> dict:
+    """A config record an older run stored (in its checkpoints, logs, experiment cells),
+    completed so that it compares equal to the same run's fresh record: each setting of
+    `added` it lacks takes its value in `defaults` (a fresh record of the default config: how
+    every run behaved before the setting existed), and the old `bf16` bool becomes its
+    `precision` (legacy_precision)."""
+    added = set(added)
+    return {**{k: v for k, v in defaults.items() if k in added}, **legacy_precision(record)}
+
+
+def settings_differ(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The settings in which a stored config record (completed: adapter.adapt.stored_config)
+    and a wanted one differ, less `ignore` and where the run is computed (HOW_RUN). A wanted
+    precision "auto" matches any stored one: the stored run's choice is what auto resumes with."""
+    skip = set(ignore) | set(HOW_RUN)
+    stored = {k: v for k, v in stored.items() if k not in skip}
+    wanted = {k: v for k, v in wanted.items() if k not in skip}
+    if wanted.get("precision") == "auto" and "precision" in stored:
+        wanted["precision"] = stored["precision"]
+    return sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
 
 
 def set_readout(path: str | Path, readout: str, out: str | Path | None = None) -> Path:

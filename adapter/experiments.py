@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.adapt import AdaptConfig, adapt, config_record, settings_differ, stored_config
-from adapter.checkpoint import file_sha256, load_checkpoint
+from adapter.adapt import AdaptConfig, adapt, config_record, stored_config
+from adapter.checkpoint import file_sha256, load_checkpoint, settings_differ
 from adapter.cli import add_config_arguments, config_from_args
 from adapter.errors import StaleStateError
 from adapter.evaluate import evaluate_pair, predict_split

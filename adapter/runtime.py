@@ -27,7 +27,7 @@ from adapter.errors import ConfigError
 from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, detnet_loss
 
 __all__ = ["PRECISIONS", "PrecisionChoice", "resolve_device", "native_bf16", "autocast", "step_loss",
-           "choose_precision", "precision_trial", "legacy_precision", "resumed_precision", "maybe_compile"]
+           "choose_precision", "precision_trial", "resumed_precision", "maybe_compile"]
 
 PRECISIONS = ("fp32", "bf16", "auto")
 LOSS_RTOL = 0.03  # bf16's loss on the trial batch may differ from fp32's by this much (relative)
@@ -84,17 +84,6 @@ def step_loss(model: torch.nn.Module, x: torch.Tensor, targets: Targets, device:
     return detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets, weights)
 
 
-def legacy_precision(record: dict) -> dict:
-    """A stored config record with the old `bf16` bool (true: bf16 autocast, false: fp32)
-    as the `precision` setting that replaced it; other records come back unchanged."""
-    if "bf16" not in record:
-        return dict(record)
-    record = dict(record)
-    bf16 = record.pop("bf16")
-    record.setdefault("precision", "bf16" if bf16 else "fp32")
-    return record
-
-
 @dataclass(frozen=True)
 class PrecisionChoice:
     """The precision a run uses, and why: `trials` holds, per precision timed, the loss of
@@ -113,7 +102,7 @@ class PrecisionChoice:
 def resumed_precision(state: dict, configured: str) -> PrecisionChoice:
     """The precision a saved state trained with: its record (`state["precision"]`), or for a
     state from before the records, its config's precision (`configured`, e.g. mapped from the
-    old `bf16` by legacy_precision)."""
+    old `bf16` by adapter.checkpoint.legacy_precision)."""
     if isinstance(state.get("precision"), dict):
         return PrecisionChoice(**state["precision"])
     if configured not in ("fp32", "bf16"):

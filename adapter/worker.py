@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from adapter.runtime import legacy_precision
+from adapter.checkpoint import legacy_precision
 from handpose.bundle import read_manifest, verify_bundle, write_check
 from service import jobs as J
 from service.jobs import Job, JobStore

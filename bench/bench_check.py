@@ -44,7 +44,8 @@ def tiny_adapt(data: str, cams: tuple[str, str], out: Path, limit: int, batch: i
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from adapter.adapt import initial_rotation_from, load_pairs
+    from adapter.adapt import load_pairs
+    from adapter.teacher import initial_rotation_from
     from adapter.check import CheckRule, decide, label_free_figures, predict_views
     from adapter.checkpoint import load_checkpoint
     from adapter.data.datasets import PairDataset, camera_pairs

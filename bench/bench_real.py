@@ -598,7 +598,7 @@ def capture_crops(capture, ref, root: Path) -> tuple[dict[int, np.ndarray], dict
 
 def evaluate_all(train_frames: tuple[int, int] = TRAIN_FRAMES, synth_limit: int = 400) -> int:
     from adapter.data.real_pairs import images_dir, load_capture, triangulated_reference
-    from adapter.runtime import legacy_precision
+    from adapter.checkpoint import legacy_precision
 
     t0 = time.perf_counter()
     machine_start = machine()

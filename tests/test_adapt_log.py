@@ -115,7 +115,7 @@ def tolerances() -> dict[str, float]:
 def comparable_fixture(path: Path = FIXTURE) -> dict:
     """The recorded log, its config in today's terms (recorded with the old `bf16: false`,
     the fp32 path it stands for today)."""
-    from adapter.runtime import legacy_precision
+    from adapter.checkpoint import legacy_precision
 
     want = json.loads(path.read_text())
     want["config"] = legacy_precision(want["config"])

@@ -135,7 +135,8 @@ def random_model(tmp_path_factory) -> Path:
 def test_ray_frame_adaptation_relates_the_views_in_the_cameras(headset, random_model, tmp_path):
     """With --frame ray the pseudo-labels are made from camera-frame joints (each view's
     ray-frame output rotated by its crop's rotation) and handed back in the ray frame."""
-    from adapter.adapt import AdaptConfig, adapt, initial_rotation_from, teacher_predict
+    from adapter.adapt import AdaptConfig, adapt
+    from adapter.teacher import initial_rotation_from, teacher_predict
     from adapter.pairset import load_pairs
     from handpose.geometry import kabsch, mean_rotation
 

@@ -10,9 +10,9 @@ from dataclasses import replace
 import pytest
 import torch
 
+from adapter.checkpoint import legacy_precision
 from adapter.errors import ConfigError
-from adapter.runtime import (PrecisionChoice, choose_precision, legacy_precision, maybe_compile, precision_trial,
-                             resolve_device, step_loss)
+from adapter.runtime import PrecisionChoice, choose_precision, maybe_compile, precision_trial, resolve_device, step_loss
 
 CPU = torch.device("cpu")
 no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
@@ -124,7 +124,8 @@ def test_the_precision_trial_leaves_the_model_and_the_random_state_alone():
 
 
 def test_old_bf16_records_map_to_precision():
-    from adapter.adapt import AdaptConfig, config_record, settings_differ, stored_config
+    from adapter.adapt import AdaptConfig, config_record, stored_config
+    from adapter.checkpoint import settings_differ
 
     assert legacy_precision({"bf16": True, "lr": 1.0}) == {"precision": "bf16", "lr": 1.0}
     assert legacy_precision({"bf16": False}) == {"precision": "fp32"}

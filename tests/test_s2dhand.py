@@ -289,7 +289,7 @@ def test_pseudo_labels_blend_and_ablation_switches(rng):
 
 
 def test_target_weights_follow_the_teachers_peaks():
-    from adapter.adapt import TeacherView, target_weights
+    from adapter.teacher import TeacherView, target_weights
 
     torch.manual_seed(0)
     peaks = torch.randint(0, 32, (3, 21, 2)).float()
