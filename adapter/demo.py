@@ -37,7 +37,7 @@ def stb_frame0(stb: Path) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     u = cam["fx"] * joints[:, 0] / joints[:, 2] + cam["tx"]
     v = cam["fy"] * joints[:, 1] / joints[:, 2] + cam["ty"]
     u_right = u - cam["fx"] * cam["baseline"] / joints[:, 2]
-    boxes = square_box(np.stack([u, v], -1)), square_box(np.stack([u_right, v], -1))
+    boxes = square_box(np.stack([u, v], -1), 1.5), square_box(np.stack([u_right, v], -1), 1.5)  # the reference's
     return boxes, mirror_joints(stb_to_project(para)[0])  # stb_to_project mirrors to a right hand
 
 

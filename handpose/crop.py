@@ -50,9 +50,10 @@ def heatmap_to_crop(cells: np.ndarray, input_size: int = INPUT_SIZE,
     return (np.asarray(cells, dtype=np.float64) + 0.5) * s - 0.5
 
 
-def square_box(points: np.ndarray, margin: float = 1.5) -> np.ndarray:
+def square_box(points: np.ndarray, margin: float) -> np.ndarray:
     """A square box (x0, y0, x1, y1) in px centred on the extent of 2D points (N, 2), with
-    side = margin x the larger extent (the reference pipeline's hand box)."""
+    side = margin x the larger extent (the reference pipeline's hand box at margin 1.5). A
+    box's own square: its two corners as the points, `square_box(np.reshape(box, (2, 2)), m)`."""
     points = np.asarray(points, dtype=np.float64)
     lo, hi = points.min(0), points.max(0)
     centre, side = (lo + hi) / 2.0, max(float((hi - lo).max()) * margin, 1.0)

@@ -9,10 +9,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from handpose.crop import crop_image
+from handpose.crop import crop_image, square_box
 
-from .loading import (DataError, load_json, mirror_image, mirror_labels, read_image,
-                      square_box, to_tensor)
+from .loading import DataError, load_json, mirror_image, mirror_labels, read_image, to_tensor
 
 # AssemblyHands (InterHand2.6M order, per hand): 0-3 thumb tip..base, 4-7 index tip..base,
 # 8-11 middle, 12-15 ring, 16-19 little, 20 wrist; right hand 0-20, left 21-41.
@@ -114,7 +113,7 @@ class AssemblyHandsDataset(Dataset):
                             f"{valid.size} entries, expected 42")
         visible = assemblyhands_to_project(valid[:, None], side)[:, 0] > 0
         img = read_image(self.image_root / im["file_name"])
-        crop, affine = crop_image(img, square_box(box, self.margin))
+        crop, affine = crop_image(img, square_box(np.reshape(box, (2, 2)), self.margin))
         uv = uv_full @ affine[:, :2].T + affine[:, 2]
         return {"image": crop, "joints": cam.astype(np.float32), "uv": uv.astype(np.float32),
                 "visible": visible, "side": side, "camera": str(im["camera"]),

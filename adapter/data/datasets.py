@@ -24,8 +24,7 @@ from .assemblyhands import (ASSEMBLYHANDS_TO_PROJECT, AssemblyHandsDataset,
                             AssemblyHandsPairDataset, assemblyhands_to_project)
 from .generated import (REQUIRED_ANNOTATIONS, PairDataset, SingleViewDataset, camera_pairs,
                         headset_cameras, load_annotations, read_meta, rig_relative_rotation)
-from .loading import (DataError, load_json, mirror_image, mirror_labels, read_image,
-                      square_box, to_tensor, view_crop)
+from .loading import DataError, load_json, mirror_image, mirror_labels, read_image, to_tensor, view_crop
 from .pairs import (IMAGE_EXTENSIONS, MAX_SKIPPED, FolderPairDataset, SkippedPair,
                     VideoPairDataset, load_boxes)
 
@@ -34,5 +33,5 @@ __all__ = ["ASSEMBLYHANDS_TO_PROJECT", "IMAGE_EXTENSIONS", "MAX_SKIPPED",
            "DataError", "FolderPairDataset", "PairDataset", "SingleViewDataset", "SkippedPair",
            "VideoPairDataset", "assemblyhands_to_project", "camera_pairs", "headset_cameras",
            "load_annotations", "load_boxes", "load_json", "mirror_image", "mirror_labels",
-           "read_image", "read_meta", "rig_relative_rotation", "square_box", "to_tensor",
+           "read_image", "read_meta", "rig_relative_rotation", "to_tensor",
            "view_crop"]

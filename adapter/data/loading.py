@@ -15,8 +15,7 @@ import numpy as np
 import torch
 
 from adapter.errors import AdapterError
-from handpose import crop
-from handpose.crop import INPUT_SIZE, crop_image, full_image_box, normalise_image
+from handpose.crop import INPUT_SIZE, crop_image, full_image_box, normalise_image, square_box
 from handpose.skeleton import mirror_joints, mirror_uv
 
 
@@ -56,17 +55,12 @@ def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(normalise_image(img)))
 
 
-def square_box(box, margin: float = 1.0) -> np.ndarray:
-    """A box (x0, y0, x1, y1) -> the square of side max(w, h) * margin, same centre."""
-    return crop.square_box(np.reshape(np.asarray(box, dtype=np.float64), (2, 2)), margin)
-
-
 def view_crop(img: np.ndarray, box=None, margin: float = 1.0) -> np.ndarray:
     """The 128x128 crop (uint8) of a view (H, W[, 3]): its hand box (x0, y0, x1, y1)
     full-image px made square (side max(w, h) * margin), or without a box the whole image,
     padded to a square and never stretched (`handpose.crop.full_image_box`, the service's
     rule, so a job adapts on the crops that serving sees)."""
-    square = full_image_box(*img.shape[:2]) if box is None else square_box(box, margin)
+    square = full_image_box(*img.shape[:2]) if box is None else square_box(np.reshape(box, (2, 2)), margin)
     return crop_image(img, square)[0]
 
 

@@ -11,6 +11,7 @@ annotation archives with fixed time stamps, meta.json without times).
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import os
@@ -291,7 +292,9 @@ def generate(cfg: Config, progress: bool = True) -> dict:
     return meta
 
 
-def config_from_args(args) -> Config:
+def synth_config(args: argparse.Namespace) -> Config:
+    """The generator's Config from `python -m adapter.data synth`'s options (adapter/data/__main__.py):
+    the split sizes from --frames / --count and the fractions, the per-domain defaults, the rig read."""
     total = args.frames if args.domain == "headset" else args.count
     if total is None:
         raise SystemExit(f"--{'frames' if args.domain == 'headset' else 'count'} is required "
@@ -314,7 +317,7 @@ def config_from_args(args) -> Config:
 
 
 def main_synth(args) -> int:
-    cfg = config_from_args(args)
+    cfg = synth_config(args)
     if args.force and Path(cfg.out).exists():
         out = Path(cfg.out)
         # Only ever delete a generated set (or an empty folder), never an arbitrary folder.
