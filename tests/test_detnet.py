@@ -1,5 +1,6 @@
 import json
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,13 +10,11 @@ from adapter.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from adapter.detnet import (FAITHFUL, LIGHT, DetNet, DetNetConfig, build_detnet, count_macs,
                             load_reference_checkpoint, load_reference_state_dict, read_joints, read_local,
                             read_weighted)
-from adapter.paths import shared_dir
 
-SHAPES = shared_dir() / "data" / "reference_checkpoint" / "detnet_state_dict_shapes.json"
-# The published checkpoints' layout is development data (../shared, or $S2DHAND_SHARED); a
-# clone without it skips the tests that build a reference state dict from it.
-needs_shapes = pytest.mark.skipif(not SHAPES.is_file(),
-                                  reason=f"development data missing: {SHAPES}")
+# The published S2DHand checkpoints' layout (name -> shape of each of their 288 state-dict
+# entries), a copy of ../shared/data/reference_checkpoint/detnet_state_dict_shapes.json (whose
+# README describes the files) carried here so that these contract tests run in every clone.
+SHAPES = Path(__file__).resolve().parent / "fixtures" / "detnet_state_dict_shapes.json"
 
 
 def _reference_state(generator: torch.Generator) -> "OrderedDict[str, torch.Tensor]":
@@ -118,7 +117,6 @@ def test_a_checkpoint_from_before_the_readout_setting_keeps_argmax_and_set_reado
         set_readout(path, "soft")
 
 
-@needs_shapes
 @pytest.mark.parametrize("prefix", ["", "module."])
 def test_reference_state_dict_loads_strictly(prefix):
     state = _reference_state(torch.Generator().manual_seed(0))
@@ -129,7 +127,6 @@ def test_reference_state_dict_loads_strictly(prefix):
         torch.testing.assert_close(loaded[key], state[key])
 
 
-@needs_shapes
 def test_reference_file_round_trip(tmp_path):
     state = _reference_state(torch.Generator().manual_seed(1))
     path = tmp_path / "ckp_detnet_37.pth"
@@ -140,7 +137,6 @@ def test_reference_file_round_trip(tmp_path):
     assert torch.isfinite(out.joints).all()
 
 
-@needs_shapes
 def test_wrong_shape_is_refused_naming_the_first_bad_key():
     state = _reference_state(torch.Generator().manual_seed(0))
     state["resnet50.block2.1.conv2.weight"] = torch.zeros(128, 128, 1, 1)
@@ -149,7 +145,6 @@ def test_wrong_shape_is_refused_naming_the_first_bad_key():
         load_reference_state_dict(state)
 
 
-@needs_shapes
 def test_missing_and_unexpected_keys_are_refused():
     state = _reference_state(torch.Generator().manual_seed(0))
     del state["dmap_0.project.1.bias"]
