@@ -56,7 +56,8 @@ def test_shipped_bundle_parity_against_torch():
     model, _ = load_checkpoint(shipped() / "checkpoint.pt")
     m = read_manifest(shipped())
     crops = default_parity_crops(frames=2)
-    rep = parity_report(torch_reference(model, m.rotation, crops), run_session(cpu_session(shipped() / "model.onnx"), crops))
+    got = run_session(cpu_session(shipped() / "model.onnx"), crops)
+    rep = parity_report(torch_reference(model, m.rotation, crops), got)
     assert rep["ok"], rep
     assert rep["max_abs"] < 1e-3 and rep["unexplained_flips"] == 0
     assert rep["fused_pairs_compared"] >= len(crops) // 2

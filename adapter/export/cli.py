@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         (a.out / DEFAULT_FILE).write_text(m.bundle_id + "\n")
     par = m.parity.get("fp32", {})
     print(f"bundle {m.bundle_id}: {path} ({m.trunk} trunk, {m.precision}, layout {m.layout})")
-    print(f"summary: parity max |diff| {par.get('max_abs', float('nan')):.2e} bone units over {par.get('pairs')} pairs, "
+    print(f"summary: parity max |diff| {par.get('max_abs', float('nan')):.2e} bone units over "
+          f"{par.get('pairs')} pairs, "
           f"argmax flips {par.get('view1', {}).get('argmax_flips', 0) + par.get('view2', {}).get('argmax_flips', 0)}"
           + (f"; int8 joint change {m.parity['int8']['joint_change_mean_mm']:.2f} mm" if "int8" in m.parity else ""))
     print(presence_table(m.hand_presence))
@@ -98,7 +99,8 @@ def presence_table(hand_presence: dict) -> str:
     lines = [f"hand presence: quality = {hand_presence['weights'][0]:.3f} log mean confidence + "
              f"{hand_presence['weights'][1]:.3f} log mean bone + {hand_presence['bias']:.3f}; "
              f"hand_found when quality >= {hand_presence['threshold']:.4f}",
-             "| fold | crops | hand crops | found | background crops | rejected |", "| --- | --- | --- | --- | --- | --- |"]
+             "| fold | crops | hand crops | found | background crops | rejected |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for fold in ("calibration", "held_out"):
         f = hand_presence[fold]
         for name in ["all"] + [k for k in f if isinstance(f[k], dict)]:

@@ -64,7 +64,8 @@ def estimate_rotation_on(model: DetNet, root: str, split: str, cams: tuple[str, 
     outs = []
     for views in (v1, v2):
         o = [model(torch.from_numpy(views[s:s + 32])) for s in range(0, len(views), 32)]
-        outs.append((torch.cat([x.joints for x in o]).double().numpy(), torch.cat([x.confidence for x in o]).double().numpy()))
+        outs.append((torch.cat([x.joints for x in o]).double().numpy(),
+                     torch.cat([x.confidence for x in o]).double().numpy()))
     r, report = estimate_rotation(outs[0][0], outs[1][0], outs[0][1], outs[1][1])
     return r, {"method": report.method, "ok": bool(report.ok), "pairs": int(len(v1)), "data": str(root),
                "split": split, "cams": list(cams)}
@@ -101,7 +102,8 @@ def project_source(path: Path, layout: str | None, rotation: str | None) -> Sour
             raise BundleError(f"{path}: no camera names recorded; give --layout", path)
         return Source(model, r, bone, path, layout, prov, data)
     if rotation is None:
-        raise BundleError(f"{path} is a pre-trained checkpoint without a learned R: give --rotation identity|FILE", path)
+        raise BundleError(f"{path} is a pre-trained checkpoint without a learned R: give --rotation "
+                          "identity|FILE", path)
     if layout is None:
         raise BundleError(f"{path}: give --layout (the camera pair's name, e.g. stb)", path)
     prov.update({"kind": "pretrained", "rotation_source": rotation})
