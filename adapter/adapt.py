@@ -4,7 +4,8 @@ one fixed camera pair from unlabeled image pairs, without camera parameters.
     python -m adapter adapt --checkpoint models/pretrained/detnet_light.pt \
         --data data/h1 --cams top_left top_right --out runs/adapt_h1_tl_tr
 
-The loop, in the paper's order, for every batch of pairs (x1, x2):
+The loop, in the paper's order, for every batch of pairs (x1, x2) (`adaptation_step`; the teacher's
+pieces are adapter.teacher's):
   1. the momentum teacher H(θ̄) predicts both views (joints, heatmaps, confidences);
   2. pseudo-labels ŷ = α ŷ_abm + (1 - α) ŷ_rgr from attention-based merging and
      rotation-guided refinement of the teacher's predictions with the current R;
