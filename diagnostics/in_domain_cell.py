@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from adapter.adapt import WEIGHTS_3D, AdaptConfig, LabelFn, TeacherView, adapt
+from adapter.adapt import AdaptConfig, LabelFn, adapt
+from adapter.teacher import WEIGHTS_3D, TeacherView
 from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split, true_rotation
 from adapter.loss import location_targets

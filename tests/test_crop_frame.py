@@ -135,7 +135,8 @@ def random_model(tmp_path_factory) -> Path:
 def test_ray_frame_adaptation_relates_the_views_in_the_cameras(headset, random_model, tmp_path):
     """With --frame ray the pseudo-labels are made from camera-frame joints (each view's
     ray-frame output rotated by its crop's rotation) and handed back in the ray frame."""
-    from adapter.adapt import AdaptConfig, adapt, initial_rotation_from, teacher_predict
+    from adapter.adapt import AdaptConfig, adapt
+    from adapter.teacher import initial_rotation_from, teacher_predict
     from adapter.pairset import load_pairs
     from handpose.geometry import kabsch, mean_rotation
 
@@ -171,7 +172,7 @@ def test_ray_frame_adaptation_relates_the_views_in_the_cameras(headset, random_m
 def test_ray_frame_needs_crop_geometry_and_a_ray_model_is_not_exported(headset, random_model, tmp_path):
     from adapter.adapt import AdaptConfig, adapt
     from adapter.errors import ConfigError
-    from adapter.export import project_source
+    from adapter.export.sources import project_source
     from handpose.bundle import BundleError
 
     folder = tmp_path / "pairs"

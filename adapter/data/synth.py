@@ -11,6 +11,7 @@ annotation archives with fixed time stamps, meta.json without times).
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import os
@@ -24,9 +25,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from adapter.errors import PlacementError
+
 from .render import View, render_view
 from .rig import Rig, load_rig, parse_rig
-from .scenes import PlacementError, sample_headset_scene, sample_source_scene
+from .scenes import sample_headset_scene, sample_source_scene
 
 GENERATOR_VERSION = "1.0.0"
 DOMAINS = ("source", "headset")
@@ -289,7 +292,9 @@ def generate(cfg: Config, progress: bool = True) -> dict:
     return meta
 
 
-def config_from_args(args) -> Config:
+def synth_config(args: argparse.Namespace) -> Config:
+    """The generator's Config from `python -m adapter.data synth`'s options (adapter/data/__main__.py):
+    the split sizes from --frames / --count and the fractions, the per-domain defaults, the rig read."""
     total = args.frames if args.domain == "headset" else args.count
     if total is None:
         raise SystemExit(f"--{'frames' if args.domain == 'headset' else 'count'} is required "
@@ -312,7 +317,7 @@ def config_from_args(args) -> Config:
 
 
 def main_synth(args) -> int:
-    cfg = config_from_args(args)
+    cfg = synth_config(args)
     if args.force and Path(cfg.out).exists():
         out = Path(cfg.out)
         # Only ever delete a generated set (or an empty folder), never an arbitrary folder.

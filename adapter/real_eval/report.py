@@ -20,7 +20,7 @@ BENCH = ".venv/bin/python -m bench.bench_real"
 def adaptation_record(log: dict, rows: dict[str, dict], held_out: dict[str, dict], src: str) -> dict:
     """One adaptation run (its log.json) against its starting model `src` on the same pair:
     before -> after on all frames (`rows`) and on the held-out ones (`held_out`), by method name."""
-    from adapter.runtime import legacy_precision
+    from adapter.checkpoint import legacy_precision
 
     before, after = rows[method_name(src)], rows[adapted_name(src)]
     cfg = log["config"]
