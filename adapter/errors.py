@@ -24,6 +24,15 @@ class StaleStateError(AdapterError):
     """A resumable state in --out that was made from another pre-trained model or config."""
 
 
+class JobFailed(AdapterError):
+    """A re-adaptation job that cannot go on (adapter/worker.py); ``code`` is machine-readable
+    (kept in the job's error as "code: message")."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
 class TrainingError(AdapterError, FloatingPointError):
     """A run that cannot go on: non-finite predictions, or an epoch without one finite step.
     The last saved state is named in the message."""

@@ -47,8 +47,9 @@ from adapter.checkpoint import CheckpointError, file_sha256, load_checkpoint, sa
 from adapter.detnet import DetNet
 from adapter.presence import PresenceCrops, default_presence_crops, measure_presence
 from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
-                             BundleError, Manifest, rotation_fields, utc_now, valid_bundle_id,
+                             BundleError, Manifest, rotation_fields, valid_bundle_id,
                              json_safe, verify_bundle, write_json_atomic)
+from handpose.clock import utc_now
 from handpose.crop import HEATMAP_SIZE, INPUT_SIZE, NORMALISATION
 from handpose.pose import MIRROR, effective_rotation
 from handpose.skeleton import DEFAULT_REFERENCE_BONE_MM, JOINT_NAMES, REFERENCE_BONE

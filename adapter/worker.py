@@ -3,7 +3,7 @@
     python -m adapter worker --db DATA/jobs.sqlite --job ID     # one job (local and Ray runners)
     python -m adapter worker --db DATA/jobs.sqlite              # claim jobs until stopped (queue mode)
 
-A job (service/jobs.py) names a folder of unlabeled pairs of the new layout, the active
+A job (jobstore/) names a folder of unlabeled pairs of the new layout, the active
 bundle to start from, the folder new bundles go into, and adapt settings. The worker:
 
 1. running: holds out every 5th pair for the check, adapts the active bundle's checkpoint on
@@ -36,10 +36,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adapter.errors import JobFailed
 from adapter.runtime import legacy_precision
 from handpose.bundle import read_manifest, verify_bundle, write_check
-from service import jobs as J
-from service.jobs import Job, JobStore
+import jobstore as J
+from jobstore import Job, JobStore
 
 MIN_PAIRS = 16  # below this the held-out fifth says nothing
 
@@ -53,14 +54,6 @@ def _adapt_default(name: str):
 
 
 _ADAPT_BATCH_SIZE: int = _adapt_default("batch_size")
-
-
-class JobFailed(RuntimeError):
-    """A job that cannot go on; ``code`` is machine-readable (kept in the job's error)."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
 
 
 def _cancel_watch(store: JobStore, job_id: str, stop: threading.Event, poll_s: float = 0.5) -> None:

@@ -24,8 +24,8 @@ import json
 import math
 import os
 import re
+import tempfile
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -65,11 +65,6 @@ def file_sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def utc_now() -> str:
-    """The current time as ISO 8601 UTC, seconds precision ('2026-12-16T21:05:00Z')."""
-    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 def valid_bundle_id(bundle_id: str) -> bool:
@@ -254,11 +249,27 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to a temporary name beside `path`, then rename (never a half file)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write JSON (indented, UTF-8) so that a reader sees the old file or the new one, never a
+    torn one, and the new one survives a power cut once this returns: a temporary file beside
+    `path`, flushed to disk, renamed over it, the folder flushed. The one writer of the JSON
+    records (manifests, check.json, the registry's pointer and index, the kept pairs' crops)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(json.dumps(data, indent=2) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
 
 
 def write_check(bundle_dir: str | Path, figures: dict) -> None:

@@ -32,9 +32,9 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from handpose.bundle import read_manifest
-from service import jobs as J
+import jobstore as J
 from service.alarm import AlarmConfig, LayoutAlarm
-from service.jobs import Job, JobStore, validate_settings
+from jobstore import Job, JobStore, validate_settings
 from service.runners import Runner, make_runner
 
 log = logging.getLogger("service.jobs")

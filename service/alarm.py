@@ -24,11 +24,11 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from typing import Any
 
 import numpy as np
 
+from handpose.clock import utc_now
 from handpose.geometry import kabsch, rotation_angle
 from handpose.epipolar import epipolar_errors, translation_given_rotation
 from handpose.rotation import robust_mean_rotation
@@ -73,10 +73,6 @@ class Observation:
     epipolar_px: float | None
 
 
-def _iso_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
-
-
 class LayoutAlarm:
     """The running alarm for one active bundle. Not thread-safe: the caller serialises
     `observe` (the service calls it from its single batching worker)."""
@@ -111,7 +107,7 @@ class LayoutAlarm:
         self.shift_deg: float | None = None
         self.rotation_threshold_deg: float | None = None
         self.epipolar_recent_px: float | None = None
-        self.reset_at = _iso_now()
+        self.reset_at = utc_now()
 
     def observe(self, j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray, conf2: np.ndarray,
                 uv1: np.ndarray | None = None, uv2: np.ndarray | None = None) -> Observation:
@@ -179,7 +175,7 @@ class LayoutAlarm:
                 routes.append("2d")
         self._over = self._over + 1 if routes else 0
         if self._over >= cfg.confirm and not self.changed:
-            self.changed, self.since, self.since_request = True, _iso_now(), self.requests
+            self.changed, self.since, self.since_request = True, utc_now(), self.requests
             self.route = "+".join(sorted(routes))  # "2d", "3d" or "2d+3d"
 
     def status(self) -> dict[str, Any]:

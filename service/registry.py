@@ -14,7 +14,6 @@ started on, so a swap never moves one mid-flight.
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import logging
 import os
@@ -26,7 +25,9 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
-from handpose.bundle import MANIFEST, BundleError, Manifest, manifest_sha256, read_check, read_manifest, verify_bundle
+from handpose.bundle import (MANIFEST, BundleError, Manifest, manifest_sha256, read_check, read_manifest, verify_bundle,
+                             write_json_atomic)
+from handpose.clock import utc_now
 from service.engine import Engine, EngineOptions
 
 log = logging.getLogger("service.registry")
@@ -61,29 +62,6 @@ class Entry:
     manifest: Manifest
     added: str
     manifest_sha256: str
-
-
-def _now() -> str:
-    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-def atomic_write_json(path: Path, payload: dict) -> None:
-    """Write JSON so that a reader sees the old file or the new one, never a torn one."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def check_bundle_id(bundle_id: str) -> str:
@@ -220,13 +198,13 @@ class Registry:
         changed = False
         for path in sorted(self.bundles_dir.iterdir()):
             if path.is_dir() and path.name not in index and (path / MANIFEST).is_file():
-                index[path.name] = {"added": _now(), "manifest_sha256": manifest_sha256(path)}
+                index[path.name] = {"added": utc_now(), "manifest_sha256": manifest_sha256(path)}
                 changed = True
         for gone in [k for k in index if not (self.bundles_dir / k).is_dir()]:
             del index[gone]
             changed = True
         if changed:
-            atomic_write_json(self.data_dir / INDEX, index)
+            write_json_atomic(self.data_dir / INDEX, index)
 
     def _index(self) -> dict:
         path = self.data_dir / INDEX
@@ -234,7 +212,7 @@ class Registry:
 
     def _newest(self) -> str | None:
         index = self._index()
-        return max(index, key=lambda k: index[k]["added"]) if index else None
+        return max(index, key=lambda k: (index[k]["added"], k)) if index else None
 
     # ----- reading ---------------------------------------------------------------------
     def pointer(self) -> Pointer:
@@ -313,8 +291,8 @@ class Registry:
                 raise RegistryError("bundle_exists", f"bundle {bundle_id!r} is already stored (delete it first)")
             os.rename(unpacked, target)
             index = self._index()
-            index[bundle_id] = {"added": _now(), "manifest_sha256": manifest_sha256(target)}
-            atomic_write_json(self.data_dir / INDEX, index)
+            index[bundle_id] = {"added": utc_now(), "manifest_sha256": manifest_sha256(target)}
+            write_json_atomic(self.data_dir / INDEX, index)
             self._prune(keep_also={bundle_id})
             return self.entry(bundle_id)
 
@@ -348,12 +326,12 @@ class Registry:
                 raise RegistryError("bundle_active", f"bundle {bundle_id!r} is active; activate another first")
             self._remove(bundle_id)
             if bundle_id == pointer.previous:
-                atomic_write_json(self.data_dir / POINTER, {"active": pointer.active, "previous": None})
+                write_json_atomic(self.data_dir / POINTER, {"active": pointer.active, "previous": None})
 
     def _remove(self, bundle_id: str) -> None:
         index = self._index()
         index.pop(bundle_id, None)
-        atomic_write_json(self.data_dir / INDEX, index)
+        write_json_atomic(self.data_dir / INDEX, index)
         # Rename first so a crash mid-delete never leaves a half bundle under its own name.
         doomed = self.tmp_dir / f"delete.{bundle_id}.{os.getpid()}"
         os.rename(self.bundles_dir / bundle_id, doomed)
@@ -382,7 +360,7 @@ class Registry:
         if self.warmup_batch > 1:  # ORT sizes its buffers on first use of a batch shape
             engine.warmup(self.warmup_batch)
         # Pointer first: if the process dies now, it restarts on the bundle it was told to serve.
-        atomic_write_json(self.data_dir / POINTER, {"active": bundle_id, "previous": previous})
+        write_json_atomic(self.data_dir / POINTER, {"active": bundle_id, "previous": previous})
         self.engine = engine
         log.info("active bundle: %s (previous: %s)", bundle_id, previous)
         if self.on_activate is not None:

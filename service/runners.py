@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from service import jobs as J
-from service.jobs import Job, JobStore
+import jobstore as J
+from jobstore import Job, JobStore
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

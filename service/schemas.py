@@ -141,7 +141,7 @@ class Ready(BaseModel):
 # ----- request bodies of the routes that read the body themselves ---------------------------
 # (/v1/adaptations takes multipart or JSON, /v1/layout any JSON object, /v1/bundles the archive
 # itself), written out so the schema carries every rule the intake enforces (service/adaptation.py,
-# service/jobs.py): names, enums, ranges, shapes. What no JSON Schema can say (an archive that
+# jobstore/adapt_settings.py): names, enums, ranges, shapes. What no JSON Schema can say (an archive that
 # unpacks into pairs, a bundle that verifies) is named by its media type.
 
 # A layout's or a data set's name (service/adaptation.py's _NAME): the first character is no
@@ -149,7 +149,7 @@ class Ready(BaseModel):
 NAME = {"type": "string", "pattern": "^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"}
 _INT = lambda lo: {"type": "integer", "minimum": lo}  # noqa: E731
 _FRACTION = {"type": "number", "minimum": 0, "maximum": 1}
-# The adapt options a job takes, one per entry of service.jobs.SETTINGS (a test keeps the two
+# The adapt options a job takes, one per entry of jobstore.SETTINGS (a test keeps the two
 # the same key for key).
 JOB_SETTINGS = {
     "type": "object", "additionalProperties": False,

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from adapter.paths import BUNDLES_DIR, REPO_ROOT, STB_DIR
-from service.jobs import Job, JobStore
+from jobstore import Job, JobStore
 
 # Tiny and fp32 (bf16 is emulated on CPUs without native bf16, 130-160 s a step; fixed, not
 # "auto", so every machine computes the same).

@@ -92,7 +92,7 @@ def test_every_route_the_client_calls_is_in_the_schema(openapi, tmp_path):
 
 def test_job_layout_and_alarm_fields_match_the_service_serialisers(tmp_path):
     from service.alarm import LayoutAlarm
-    from service.jobs import Job
+    from jobstore import Job
 
     job = Job(id="j1", layout="rig", state="queued", created="t", updated="t", spec={"source": {"kind": "recent"}}).to_dict()
     assert set(job) == {f.name for f in dataclasses.fields(M.Job)}

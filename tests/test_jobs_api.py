@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from service import jobs as J
+import jobstore as J
 from service_harness import ADMIN_TOKEN, start_server, stb_request
 from tests.jobs_helpers import TINY, render_pairs
 

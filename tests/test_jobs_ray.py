@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from service import jobs as J
-from service.jobs import JobStore
+import jobstore as J
+from jobstore import JobStore
 from tests.jobs_helpers import job_spec, render_pairs, wait_for
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e .[ray])")

@@ -20,8 +20,8 @@ import time
 import pytest
 
 from clients import AsyncClient, Client
-from service import jobs as J
-from service.jobs import Job, JobStore
+import jobstore as J
+from jobstore import Job, JobStore
 from service_harness import ADMIN_TOKEN, ROOT, start_server
 from tests.jobs_helpers import render_pairs, shipped_bundle, stb_pairs
 from tests.test_jobs_api import archive, assert_error, upload

@@ -1,14 +1,15 @@
 """The SQLite job store: states, one live job per layout, events, recovery after a crash."""
 
 import multiprocessing as mp
+import socket
 import sqlite3
 import subprocess
 import sys
 
 import pytest
 
-from service import jobs
-from service.jobs import JobStore
+import jobstore as jobs
+from jobstore import JobStore
 
 
 def test_lifecycle_records_every_state_and_step(tmp_path):
@@ -71,7 +72,7 @@ def test_recover_marks_a_dead_workers_job_interrupted_then_requeues(tmp_path):
     store = JobStore(tmp_path / "jobs.sqlite")
     job = store.create("rig2", {})
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    store.claim(f"{jobs.socket.gethostname()}:{int(dead.stdout)}")
+    store.claim(f"{socket.gethostname()}:{int(dead.stdout)}")
     alive = store.create("rig3", {})
     store.claim(jobs.worker_name())  # this process: alive, left alone
     assert store.recover(resume=False) == [job.id]

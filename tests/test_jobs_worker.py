@@ -10,8 +10,8 @@ import time
 import pytest
 
 from handpose.bundle import read_check, verify_bundle
-from service import jobs as J
-from service.jobs import JobStore
+import jobstore as J
+from jobstore import JobStore
 from service.runners import LocalRunner
 from tests.jobs_helpers import job_spec, render_pairs, wait_for
 

@@ -153,7 +153,7 @@ def test_a_hand_scale_under_10_mm_is_refused(client, scale):
 
 
 def test_the_jobs_settings_schema_is_the_intake_key_for_key():
-    from service.jobs import SETTINGS, SettingsError, validate_settings
+    from jobstore import SETTINGS, SettingsError, validate_settings
     from service.schemas import JOB_SETTINGS
 
     props = JOB_SETTINGS["properties"]

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import jobs as J
+import jobstore as J
 from service.adaptation import Adaptations, IntakeError
 from service.api.deps import json_object, require_admin
 from service.errors import ServiceError

@@ -1,17 +1,6 @@
-"""Re-adaptation jobs: a SQLite store (standard-library sqlite3, WAL) with one row per job and
-an append-only event log, shared by the service (which creates and cancels jobs) and the
-workers (which claim and run them), possibly in other processes or on other hosts that share
-the data folder. Torch-free: the service imports it.
-
-States (a job moves left to right; ``interrupted`` goes back to ``queued`` on resume):
-
-    queued -> running -> exporting -> checking -> done | rejected
-        any live state -> failed | cancelled;  running/exporting/checking -> interrupted
-
-``interrupted``: the worker died (kill -9, power) with the job mid-way; ``resume`` re-queues it
-and the worker continues from the adaptation's last checkpoint in the job's work folder. At
-most one live job (queued, running, exporting, checking, interrupted) per layout: a partial
-unique index makes the refusal atomic even between processes.
+"""The job store: a SQLite database (standard-library sqlite3, WAL) with one row per job and an
+append-only event log. Every call opens its own short connection, so the service and any
+number of workers (other processes, other hosts sharing the data folder) use one file.
 """
 
 from __future__ import annotations
@@ -23,28 +12,14 @@ import sqlite3
 import time
 import uuid
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
+from handpose.clock import utc_now
+from jobstore.errors import JobNotFound, LayoutBusy, SchemaError, TransitionError
+from jobstore.job import CANCELLED, FAILED, INTERRUPTED, LIVE, NEXT, QUEUED, RUNNING, TERMINAL, WORKING, Job
+
 SCHEMA_VERSION = 1
-
-QUEUED, RUNNING, EXPORTING, CHECKING = "queued", "running", "exporting", "checking"
-INTERRUPTED, DONE, REJECTED, FAILED, CANCELLED = "interrupted", "done", "rejected", "failed", "cancelled"
-STATES = (QUEUED, RUNNING, EXPORTING, CHECKING, INTERRUPTED, DONE, REJECTED, FAILED, CANCELLED)
-LIVE = (QUEUED, RUNNING, EXPORTING, CHECKING, INTERRUPTED)
-WORKING = (RUNNING, EXPORTING, CHECKING)  # a worker holds the job
-TERMINAL = (DONE, REJECTED, FAILED, CANCELLED)
-
-# Allowed moves; anything else is a bug in the caller and raises TransitionError.
-_NEXT = {
-    QUEUED: {RUNNING, FAILED, CANCELLED},
-    RUNNING: {EXPORTING, INTERRUPTED, FAILED, CANCELLED},
-    EXPORTING: {CHECKING, INTERRUPTED, FAILED, CANCELLED},
-    CHECKING: {DONE, REJECTED, INTERRUPTED, FAILED, CANCELLED},
-    INTERRUPTED: {QUEUED, FAILED, CANCELLED},
-}
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -77,90 +52,9 @@ CREATE INDEX IF NOT EXISTS events_by_job ON events(job_id, seq);
 """
 
 
-class JobError(Exception):
-    """Base of the store's errors; ``code`` is the machine-readable reason."""
-
-    code = "job_error"
-
-
-class JobNotFound(JobError, KeyError):
-    code = "job_not_found"
-
-    def __str__(self) -> str:  # KeyError would quote the message
-        return str(self.args[0]) if self.args else "job not found"
-
-
-class LayoutBusy(JobError):
-    """A second live job for a layout that already has one."""
-
-    code = "layout_busy"
-
-    def __init__(self, layout: str, job_id: str):
-        super().__init__(f"layout {layout!r} already has a live job {job_id}; cancel it or wait for it to end")
-        self.layout, self.job_id = layout, job_id
-
-
-class TransitionError(JobError):
-    code = "job_state_conflict"
-
-
-class SchemaError(JobError):
-    code = "job_store_schema"
-
-
-def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
 def worker_name() -> str:
     """This process as a worker: host:pid."""
     return f"{socket.gethostname()}:{os.getpid()}"
-
-
-@dataclass(frozen=True)
-class Job:
-    """One job row. ``spec`` is fixed at creation (layout source, settings, folders); progress
-    and result change as it runs."""
-
-    id: str
-    layout: str
-    state: str
-    created: str
-    updated: str
-    spec: dict[str, Any]
-    progress: dict[str, Any] = field(default_factory=dict)
-    result: dict[str, Any] = field(default_factory=dict)
-    error: str | None = None
-    worker: str | None = None
-    heartbeat: float | None = None
-    attempts: int = 0
-    cancel_requested: bool = False
-    runner_ref: str | None = None
-
-    @property
-    def live(self) -> bool:
-        return self.state in LIVE
-
-    @property
-    def activation(self) -> str | None:
-        """What became of activating the job's bundle: None where there is none to await (not
-        done, or activate=false), "pending" (done; the service has not activated it yet),
-        "activated", or "failed" (result's activation_error says why)."""
-        if self.state != DONE or not self.spec.get("activate"):  # as Adaptations.tick reads it
-            return None
-        if "activated" not in self.result:
-            return "pending"
-        return "activated" if self.result["activated"] else "failed"
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON form the API answers with."""
-        return {"id": self.id, "layout": self.layout, "state": self.state, "created": self.created,
-                "updated": self.updated, "source": self.spec.get("source"),
-                "settings": self.spec.get("settings", {}), "base_bundle": self.spec.get("base_bundle_id"),
-                "progress": self.progress, "bundle": self.result.get("bundle_id"),
-                "activated": bool(self.result.get("activated", False)), "activation": self.activation,
-                "activation_error": self.result.get("activation_error"), "check": self.result.get("check"),
-                "error": self.error, "attempts": self.attempts, "cancel_requested": self.cancel_requested}
 
 
 def _row_to_job(row: sqlite3.Row) -> Job:
@@ -215,7 +109,7 @@ class JobStore:
     @staticmethod
     def _event(db: sqlite3.Connection, job_id: str, kind: str, data: dict) -> None:
         db.execute("INSERT INTO events (job_id, time, kind, data) VALUES (?, ?, ?, ?)",
-                   (job_id, now_iso(), kind, json.dumps(data)))
+                   (job_id, utc_now(), kind, json.dumps(data)))
 
     def schema_version(self) -> int:
         with self._connect() as db:
@@ -225,7 +119,7 @@ class JobStore:
     def create(self, layout: str, spec: dict[str, Any], job_id: str | None = None) -> Job:
         """A new queued job for ``layout``; LayoutBusy when the layout has a live job."""
         job_id = job_id or uuid.uuid4().hex[:12]
-        t = now_iso()
+        t = utc_now()
         with self._write() as db:
             busy = db.execute(f"SELECT id FROM jobs WHERE layout=? AND state IN ({','.join('?' * len(LIVE))})",
                               (layout, *LIVE)).fetchone()
@@ -269,7 +163,7 @@ class JobStore:
             job = self._get(db, job_id)
             if job.state in TERMINAL:
                 raise TransitionError(f"job {job_id} already ended ({job.state})")
-            db.execute("UPDATE jobs SET cancel_requested=1, updated=? WHERE id=?", (now_iso(), job_id))
+            db.execute("UPDATE jobs SET cancel_requested=1, updated=? WHERE id=?", (utc_now(), job_id))
             self._event(db, job_id, "cancel", {"state": job.state})
             if job.state in (QUEUED, INTERRUPTED):
                 self._set_state(db, job, CANCELLED, error="cancelled before it ran")
@@ -285,7 +179,7 @@ class JobStore:
         with self._write() as db:
             job = self._get(db, job_id)
             result = {**job.result, **fields}
-            db.execute("UPDATE jobs SET result=?, updated=? WHERE id=?", (json.dumps(result), now_iso(), job_id))
+            db.execute("UPDATE jobs SET result=?, updated=? WHERE id=?", (json.dumps(result), utc_now(), job_id))
             self._event(db, job_id, "result", fields)
         return self.get(job_id)
 
@@ -347,7 +241,7 @@ class JobStore:
         progress = {"step": step, "total": total, "losses": losses}
         with self._write() as db:
             db.execute("UPDATE jobs SET progress=?, heartbeat=?, updated=? WHERE id=?",
-                       (json.dumps(progress), time.time(), now_iso(), job_id))
+                       (json.dumps(progress), time.time(), utc_now(), job_id))
             self._event(db, job_id, "step", {**progress, **({"worker": worker} if worker else {})})
 
     def log(self, job_id: str, message: str, **data: Any) -> None:
@@ -369,9 +263,9 @@ class JobStore:
 
     def _set_state(self, db: sqlite3.Connection, job: Job, state: str, error: str | None = None,
                    worker: str | None = None, **data: Any) -> None:
-        if state not in _NEXT.get(job.state, set()):
+        if state not in NEXT.get(job.state, set()):
             raise TransitionError(f"job {job.id}: {job.state} -> {state} is not allowed")
-        sets, args = ["state=?", "updated=?"], [state, now_iso()]
+        sets, args = ["state=?", "updated=?"], [state, utc_now()]
         if error is not None:
             sets.append("error=?")
             args.append(error)
@@ -407,81 +301,3 @@ def _pid_alive(pid: int) -> bool:
         return stat.rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return True
-
-
-# The `adapt` command's options a job may set, with their checks (the service validates a
-# request with these before anything is stored; the worker passes them to AdaptConfig).
-def _int(lo: int):
-    # JSON Schema's "integer" (the schema's JOB_SETTINGS) takes 32.0 as well as 32, so the
-    # intake does too; validate_settings stores it as the int.
-    def check(v: Any) -> bool:
-        return (isinstance(v, int) or (isinstance(v, float) and v.is_integer())) and not isinstance(v, bool) and v >= lo
-
-    check.integer = True  # type: ignore[attr-defined]
-    return check
-
-
-def _num(lo: float, hi: float = float("inf"), open_lo: bool = False):
-    return lambda v: (isinstance(v, (int, float)) and not isinstance(v, bool)
-                      and (v > lo if open_lo else v >= lo) and v <= hi)
-
-
-SETTINGS = {
-    "epochs": _int(1), "limit": _int(0), "batch_size": _int(1), "n_init": _int(1), "lr": _num(0.0, 1.0, True),
-    "alpha": _num(0.0, 1.0), "beta": _num(0.0, float("inf"), True), "use_abm": lambda v: isinstance(v, bool),
-    "use_rgr": lambda v: isinstance(v, bool), "rgr_iters": _int(1), "scale": lambda v: v in ("rms", "lsq", "bone"),
-    "weight_3d": lambda v: v in ("teacher", "peak", "label"), "precision": lambda v: v in ("fp32", "bf16", "auto"),
-    "bf16": lambda v: isinstance(v, bool),  # the old form of precision (true: bf16, false: fp32)
-    "seed": _int(0), "save_every": _int(0), "teacher_momentum": _num(0.0, 1.0), "rotation_momentum": _num(0.0, 1.0),
-    # 0 by default, the paper's loss: 30 (the shipped model's distillation weight) adapted
-    # worse on 5 of 6 real pairs (bench/results/real_adapt.json, docs/jobs.md)
-    "loss_readout": _num(0.0, 1000.0),
-}
-HOLDOUT_EVERY = 5  # the worker holds out every 5th pair for the check (adapter.check.split_holdout)
-
-
-def adaptation_pairs(usable: int, settings: dict[str, Any], holdout_every: int = HOLDOUT_EVERY) -> int:
-    """How many of a job's `usable` pairs the worker adapts on: all but every
-    `holdout_every`-th (held out for the check; adapter.check.split_holdout's rule), then at
-    most settings["limit"] when set."""
-    n = usable - usable // holdout_every if holdout_every > 1 else usable
-    limit = settings.get("limit") or 0
-    return min(n, limit) if limit else n
-
-
-def batch_refusal(settings: dict[str, Any], adapting: int, usable: int, holdout_every: int = HOLDOUT_EVERY) -> str | None:
-    """Why a job's own `batch_size` cannot run on the pairs it adapts on (more than one batch
-    is needed for a step), naming the settings key; None when it can or the job sets none (the
-    worker then fits the batch to the pairs)."""
-    batch = settings.get("batch_size")
-    if batch is None or batch <= adapting:
-        return None
-    limit = f", then settings.limit {settings['limit']}" if settings.get("limit") else ""
-    return (f"settings.batch_size {batch} is more than the {adapting} pairs this job adapts on ({usable} usable, "
-            f"every {holdout_every}th held out for the check{limit}): send a batch_size of {adapting} or less, "
-            "leave it out (the batch is then fitted to the pairs), or send more pairs")
-
-
-class SettingsError(JobError):
-    code = "invalid_settings"
-
-    def __init__(self, message: str, field: str | None = None):
-        super().__init__(message)
-        self.field = field
-
-
-def validate_settings(settings: Any) -> dict[str, Any]:
-    """A job's adaptation settings (a JSON object of `adapt` options by name) checked;
-    SettingsError names the first bad key."""
-    if settings is None:
-        return {}
-    if not isinstance(settings, dict):
-        raise SettingsError("settings must be a JSON object of adapt options by name", "settings")
-    for key, value in settings.items():
-        if key not in SETTINGS:
-            raise SettingsError(f"unknown setting {key!r}; known: {', '.join(sorted(SETTINGS))}", "settings")
-        if key == "beta" and value == "inf":
-            continue
-        if not SETTINGS[key](value):
-            raise SettingsError(f"setting {key!r} has a bad value {value!r}", "settings")
-    return {k: int(v) if getattr(SETTINGS[k], "integer", False) else v for k, v in settings.items()}
