@@ -1,5 +1,5 @@
 """Layout-change alarm: does the camera pair still look like the one the active bundle was
-adapted to? numpy only (the service imports it).
+adapted to? numpy only (the service imports it); its settings are service.config.AlarmConfig.
 
 Two routes, both per request and both summarised by a robust running statistic over the last
 K confident requests, compared with a reference window (the first K confident requests after
@@ -32,27 +32,7 @@ from handpose.clock import utc_now
 from handpose.geometry import kabsch, rotation_angle
 from handpose.epipolar import epipolar_errors, translation_given_rotation
 from handpose.rotation import robust_mean_rotation
-
-
-@dataclass(frozen=True)
-class AlarmConfig:
-    """window: K confident requests per statistic; min_confidence: mean joint confidence
-    (both views) for a request to count; threshold_deg: 3D route, shift of the windows' mean
-    rotation; epipolar_ratio / epipolar_margin_px: 2D route, the recent median error must
-    exceed ratio x reference + margin; noise_z: the 3D threshold is at least noise_z standard
-    errors of the difference of two window means, from the reference window's own spread
-    (per-frame rotations 40-80° off make a fixed threshold fire on noise); confirm: consecutive confident requests over a
-    threshold before the alarm is raised (one odd window is not a moved camera)."""
-
-    window: int = 40
-    min_confidence: float = 0.05
-    threshold_deg: float = 8.0
-    epipolar_ratio: float = 1.6
-    epipolar_margin_px: float = 2.0
-    confirm: int = 5
-    noise_z: float = 4.5
-    stride_3d: int = 4  # the robust window mean (~10 ms) is recomputed every stride_3d requests
-    min_joint_confidence: float = 0.0  # joints used by the 2D route
+from service.config import AlarmConfig
 
 
 def request_rotation(j1: np.ndarray, j2: np.ndarray, conf1: np.ndarray | None = None,

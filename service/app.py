@@ -9,7 +9,7 @@ import logging
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
-from service.adaptation import Adaptations, JobSettings
+from service.adaptation import Adaptations
 from service.api import adaptations, bundles, docs, health, layout, pose, viewer
 from service.batching import MicroBatcher
 from service.config import Settings
@@ -38,7 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            on_batch=metrics.batch_size.observe, on_depth=metrics.queue_depth.set,
                            adaptive=settings.adaptive_batching)
     streams = StreamTracker(settings.stream_margin, settings.stream_ttl_s, settings.max_streams)
-    jobs = Adaptations(settings.data_dir, registry, JobSettings())
+    jobs = Adaptations(settings.data_dir, registry, settings.jobs, settings.alarm)
     jobs.attach_metrics(metrics.registry)
 
     @contextlib.asynccontextmanager
@@ -78,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if method == "POST" and path.rstrip("/") == "/v1/bundles":
             return settings.max_bundle_bytes
         if method == "POST" and path.rstrip("/") == "/v1/adaptations":
-            return jobs.settings.max_pairs_bytes
+            return settings.jobs.max_pairs_bytes
         return settings.max_request_bytes
 
     app.add_middleware(BodyLimit, limit_for=limit_for)

@@ -1,7 +1,11 @@
 """One error body for every 4xx/5xx answer: {"error": {"code", "message", "field"}}.
 
-Domain code raises ServiceError (or the engine's ImageError, the bundle's BundleError);
-install_handlers maps each to its status in one place, so routes never build error bodies.
+Routes and dependencies raise ServiceError (an HTTP answer: status, code, message, field).
+The domain raises its own errors, each with a code and a field and no status: the engine's
+ImageError, the registry's RegistryError, service.archives' ArchiveError, the intake's
+IntakeError, the job store's JobError (jobstore.errors), the bundle's BundleError. The
+tables below are the one place a code gets its status, and install_handlers the one place a
+domain error becomes the error body, so routes never catch or convert them.
 """
 
 from __future__ import annotations
@@ -16,7 +20,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from handpose.bundle import BundleError
+from jobstore import JobError
+from service.archives import ArchiveError
 from service.engine import ImageError
+from service.intake import IntakeError
 from service.registry import RegistryError
 
 log = logging.getLogger("service")
@@ -26,7 +33,20 @@ IMAGE_STATUS = {"image_undecodable": 400, "image_empty": 400, "image_too_large":
                 "box_invalid": 422, "box_outside_image": 422, "image_too_small": 422, "box_too_small": 422}
 # The registry's refusals and their statuses.
 REGISTRY_STATUS = {"bundle_not_found": 404, "bundle_exists": 409, "bundle_active": 409, "no_previous_bundle": 409,
-                   "archive_invalid": 400, "archive_unsafe": 400, "archive_too_large": 413, "bundle_invalid": 422}
+                   "archive_unsafe": 400, "bundle_invalid": 422}
+# An uploaded archive refused (a bundle's, a job's pairs: service/archives.py).
+ARCHIVE_STATUS = {"archive_invalid": 400, "archive_unsafe": 400, "archive_too_large": 413}
+# A job or layout request refused (service/intake.py, service/layout.py, service/adaptation.py).
+INTAKE_STATUS = {"invalid_layout": 422, "invalid_intrinsics": 422, "pairs_layout": 422, "field_missing": 422,
+                 "invalid_source": 422, "invalid_dataset": 422, "path_outside_data": 400, "dataset_not_found": 404,
+                 "no_recent_pairs": 409, "too_few_pairs": 422, "no_active_bundle": 503}
+# The job store's errors (jobstore/errors.py) a request can meet; the intake answers with the
+# same codes (invalid_settings, layout_busy) where it refuses the same thing first.
+JOB_STATUS = {"job_not_found": 404, "job_state_conflict": 409, "layout_busy": 409, "invalid_settings": 422}
+# Every domain code and its status: one code, one status, whoever raises it.
+STATUS = {**IMAGE_STATUS, **REGISTRY_STATUS, **ARCHIVE_STATUS, **INTAKE_STATUS, **JOB_STATUS}
+# The domain's error types; each carries `code` and `field` (None: about no one field).
+DOMAIN_ERRORS = (ImageError, RegistryError, ArchiveError, IntakeError, JobError)
 # Statuses Starlette raises by itself (unknown route, wrong method), with our codes.
 HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
               405: "method_not_allowed", 406: "not_acceptable", 413: "payload_too_large",
@@ -100,13 +120,14 @@ def install_handlers(app: FastAPI) -> None:
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:
         return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
 
-    @app.exception_handler(ImageError)
-    async def _image(_: Request, exc: ImageError) -> JSONResponse:
-        return error_response(IMAGE_STATUS.get(exc.code, 400), exc.code, str(exc), exc.field)
+    async def _domain(request: Request, exc: Exception) -> JSONResponse:
+        status = STATUS.get(exc.code)
+        if status is None:  # a code without a status is a bug: answered as one
+            return await _crash(request, exc)
+        return error_response(status, exc.code, str(exc), getattr(exc, "field", None))
 
-    @app.exception_handler(RegistryError)
-    async def _registry(_: Request, exc: RegistryError) -> JSONResponse:
-        return error_response(REGISTRY_STATUS.get(exc.code, 400), exc.code, exc.message)
+    for kind in DOMAIN_ERRORS:
+        app.add_exception_handler(kind, _domain)
 
     @app.exception_handler(BundleError)
     async def _bundle(_: Request, exc: BundleError) -> JSONResponse:

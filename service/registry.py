@@ -23,11 +23,12 @@ import tarfile
 import tempfile
 import threading
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 from handpose.bundle import (MANIFEST, BundleError, Manifest, manifest_sha256, read_check, read_manifest, verify_bundle,
                              write_json_atomic)
 from handpose.clock import utc_now
+from service.archives import extract_archive
 from service.engine import Engine, EngineOptions
 
 log = logging.getLogger("service.registry")
@@ -36,7 +37,6 @@ POINTER = "active.json"
 INDEX = "index.json"
 DEFAULT = "DEFAULT"  # optional file in the shipped bundles folder naming the default id
 BUNDLE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-CHUNK = 1 << 20
 
 
 class RegistryError(Exception):
@@ -68,68 +68,6 @@ def check_bundle_id(bundle_id: str) -> str:
     if not BUNDLE_ID.match(bundle_id or ""):
         raise RegistryError("bundle_not_found", f"no bundle {bundle_id!r} (ids are letters, digits, '.', '_', '-')")
     return bundle_id
-
-
-def extract_archive(archive: Path, dest: Path, max_unpacked: int, max_members: int) -> None:
-    """Unpack a bundle .tar.gz into the empty folder `dest`, refusing anything that could write
-    outside it: absolute names, '..', links, devices, more than `max_members` entries or
-    `max_unpacked` bytes (counted as written, not as the headers claim). One top-level folder
-    (as GET .../archive makes) is stripped."""
-    try:
-        tar = tarfile.open(archive, mode="r:gz")
-    except (tarfile.TarError, OSError, EOFError) as exc:
-        raise RegistryError("archive_invalid", f"upload is not a gzip-compressed tar archive ({exc})") from exc
-    with tar:
-        try:
-            members = []
-            for member in tar:
-                if len(members) >= max_members:
-                    raise RegistryError("archive_invalid", f"archive has more than {max_members} entries")
-                members.append(member)
-        except (tarfile.TarError, OSError, EOFError) as exc:
-            raise RegistryError("archive_invalid", f"archive is corrupt ({exc})") from exc
-        names: list[tuple[tarfile.TarInfo, PurePosixPath]] = []
-        for member in members:
-            name = member.name
-            path = PurePosixPath(name)
-            if name.startswith(("/", "\\")) or path.is_absolute() or re.match(r"^[A-Za-z]:", name):
-                raise RegistryError("archive_unsafe", f"archive entry {name!r} is an absolute path")
-            if ".." in path.parts or "\\" in name:
-                raise RegistryError("archive_unsafe", f"archive entry {name!r} leaves its folder ('..')")
-            if member.issym() or member.islnk():
-                raise RegistryError("archive_unsafe", f"archive entry {name!r} is a link")
-            if not (member.isfile() or member.isdir()):
-                raise RegistryError("archive_unsafe", f"archive entry {name!r} is not a file or folder")
-            parts = tuple(p for p in path.parts if p not in ("", "."))
-            if parts:
-                names.append((member, PurePosixPath(*parts)))
-        tops = {p.parts[0] for _, p in names}
-        strip = len(tops) == 1 and not any(len(p.parts) == 1 and m.isfile() for m, p in names)
-        written, seen = 0, set()
-        for member, path in names:
-            rel = PurePosixPath(*path.parts[1:]) if strip else path
-            if not rel.parts:
-                continue
-            target = dest.joinpath(*rel.parts)
-            if dest.resolve() not in target.resolve().parents:
-                raise RegistryError("archive_unsafe", f"archive entry {member.name!r} leaves its folder")
-            if member.isdir():
-                target.mkdir(parents=True, exist_ok=True)
-                continue
-            if rel in seen:
-                raise RegistryError("archive_invalid", f"archive entry {member.name!r} appears twice")
-            seen.add(rel)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                src = tar.extractfile(member)
-                with src, open(target, "wb") as out:
-                    while chunk := src.read(CHUNK):
-                        written += len(chunk)
-                        if written > max_unpacked:
-                            raise RegistryError("archive_too_large", f"archive unpacks to more than {max_unpacked} bytes")
-                        out.write(chunk)
-            except (tarfile.TarError, OSError, EOFError) as exc:
-                raise RegistryError("archive_invalid", f"archive is corrupt at {member.name!r} ({exc})") from exc
 
 
 def write_archive(bundle_dir: Path, out: Path) -> None:
@@ -248,13 +186,13 @@ class Registry:
 
     # ----- changing --------------------------------------------------------------------
     def add_archive(self, archive: Path) -> Entry:
-        """Unpack an uploaded archive safely, verify it (schema and every hash) and store it.
-        A bundle that fails is refused and nothing stored changes."""
+        """Unpack an uploaded archive safely (service.archives: ArchiveError), verify it (schema
+        and every hash) and store it. A bundle that fails is refused and nothing stored changes."""
         work = Path(tempfile.mkdtemp(dir=self.tmp_dir, prefix="upload."))
         try:
             unpacked = work / "bundle"
             unpacked.mkdir()
-            extract_archive(archive, unpacked, self.max_unpacked_bytes, self.max_archive_members)
+            extract_archive(archive, unpacked, self.max_unpacked_bytes, self.max_archive_members, strip_top=True)
             return self._store(unpacked)
         finally:
             shutil.rmtree(work, ignore_errors=True)

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from handpose.bundle import MANIFEST
-from service.registry import RegistryError, extract_archive
+from service.archives import ArchiveError, extract_archive
+from service.registry import RegistryError
 from service_harness import ADMIN_TOKEN, start_server, stb_request
 from test_service_api import assert_error
 
@@ -107,7 +108,7 @@ def test_archive_round_trip(store, tmp_path):
     out = tmp_path / "x"
     out.mkdir()
     (tmp_path / "a.tar.gz").write_bytes(r.content)
-    extract_archive(tmp_path / "a.tar.gz", out, 1 << 30, 64)
+    extract_archive(tmp_path / "a.tar.gz", out, 1 << 30, 64, strip_top=True)
     for name in json.loads((shipped_bundle() / MANIFEST).read_text())["files"]:
         assert (out / name).read_bytes() == (shipped_bundle() / name).read_bytes()
 
@@ -236,10 +237,45 @@ def test_extract_archive_refusals(tmp_path):
         archive.write_bytes(tar_gz(entries))
         dest = tmp_path / name
         dest.mkdir()
-        with pytest.raises(RegistryError) as err:
-            extract_archive(archive, dest, max_unpacked=50, max_members=4)
+        with pytest.raises(ArchiveError) as err:
+            extract_archive(archive, dest, max_bytes=50, max_members=4, strip_top=True)
         assert err.value.code in {"archive_unsafe", "archive_invalid", "archive_too_large"}
+        # Every entry is checked before one is written (a size is known only while writing).
+        assert err.value.code == "archive_too_large" or not any(dest.iterdir()), name
     assert not (tmp_path.parent / "x").exists()
+
+
+def test_the_same_rules_for_a_zip_of_pairs(tmp_path):
+    """A job's pairs (.zip or any .tar) are unpacked by the same function under the same rules."""
+    import io
+    import zipfile
+
+    def zipped(entries: dict[str, bytes]) -> Path:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            for name, data in entries.items():
+                z.writestr(name, data)
+        path = tmp_path / f"{len(list(tmp_path.iterdir()))}.zip"
+        path.write_bytes(buf.getvalue())
+        return path
+
+    def refused(archive: Path, **limits) -> str:
+        dest = tmp_path / f"out-{archive.stem}"
+        dest.mkdir()
+        with pytest.raises(ArchiveError) as err:
+            extract_archive(archive, dest, limits.get("max_bytes", 1000), limits.get("max_members", 4), zip_ok=True,
+                            noun="pairs archive", field="pairs")
+        assert err.value.field == "pairs" and (err.value.code == "archive_too_large" or not any(dest.iterdir()))
+        return err.value.code
+
+    assert refused(zipped({"../x.png": b"1"})) == "archive_unsafe"
+    assert refused(zipped({"/x.png": b"1"})) == "archive_unsafe"
+    assert refused(zipped({f"view1/{i}.png": b"1" for i in range(5)})) == "archive_invalid"
+    assert refused(zipped({"view1/a.png": b"1" * 2000})) == "archive_too_large"
+    good = tmp_path / "good"
+    good.mkdir()
+    extract_archive(zipped({"set/view1/a.png": b"1", "set/view2/a.png": b"2"}), good, 1000, 4, zip_ok=True)
+    assert (good / "set" / "view2" / "a.png").read_bytes() == b"2"  # no folder stripped without strip_top
 
 
 def test_add_bundle_dir_verifies_and_copies(tmp_path):

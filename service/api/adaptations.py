@@ -1,24 +1,23 @@
 """/v1/adaptations: start a re-adaptation job (an uploaded archive of pairs, the recently kept
 request pairs, or a data set under the data folder), follow it, cancel it. Admin token on
 every route, reads included: a job's record names its data set and error, its log the
-device's files. Thin: parse, call service.adaptation.Adaptations, map its refusals."""
+device's files. Thin: parse, call service.adaptation.Adaptations; its refusals become the one
+error body in service/errors.py."""
 
 from __future__ import annotations
 
 import json
 import os
 import tempfile
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
 
-import jobstore as J
-from service.adaptation import Adaptations, IntakeError
-from service.api.deps import json_object, require_admin
+from service.adaptation import Adaptations
+from service.api.deps import json_object, media_type, require_admin
 from service.errors import ServiceError
 from service.schemas import ADAPTATION_BODY, ErrorBody
 
@@ -29,19 +28,6 @@ LIST_ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 422)}
 
 def adaptations(request: Request) -> Adaptations:
     return request.app.state.adaptations
-
-
-@contextmanager
-def domain_errors() -> Iterator[None]:
-    """The domain's refusals as the one error body."""
-    try:
-        yield
-    except IntakeError as exc:
-        raise ServiceError(exc.status, exc.code, exc.message, exc.field) from None
-    except J.JobNotFound as exc:
-        raise ServiceError(404, exc.code, str(exc)) from None
-    except J.TransitionError as exc:
-        raise ServiceError(409, exc.code, str(exc)) from None
 
 
 def _bool(value: Any, field: str) -> bool:
@@ -59,7 +45,7 @@ def _bool(value: Any, field: str) -> bool:
                          "Answers 202 with the job; one live job per layout.",
              openapi_extra={"requestBody": ADAPTATION_BODY})
 async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) -> JSONResponse:
-    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    media = media_type(request.headers.get("content-type"))
     if media == "application/json":
         body = await json_object(request)
         kind = body.get("source")
@@ -67,9 +53,8 @@ async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) 
             raise ServiceError(422, "invalid_source", "source: 'recent' or 'dataset' (an archive is sent as multipart)",
                                "source")
         source = {"kind": kind, **({"name": body.get("name")} if kind == "dataset" else {})}
-        with domain_errors():
-            job = await run_in_threadpool(svc.create, body.get("layout"), source, body.get("settings"), None,
-                                          _bool(body.get("activate", True), "activate"))
+        job = await run_in_threadpool(svc.create, body.get("layout"), source, body.get("settings"), None,
+                                      _bool(body.get("activate", True), "activate"))
         return JSONResponse(job.to_dict(), status_code=202)
     if media != "multipart/form-data":
         raise ServiceError(415, "unsupported_media_type", f"expected multipart/form-data or application/json, got {media or 'none'!r}")
@@ -89,9 +74,8 @@ async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) 
             with os.fdopen(fd, "wb") as out:
                 while chunk := await upload.read(1 << 20):
                     out.write(chunk)
-            with domain_errors():
-                job = await run_in_threadpool(svc.create, form.get("layout"), {"kind": "upload"}, settings, path,
-                                              _bool(form.get("activate", "true"), "activate"))
+            job = await run_in_threadpool(svc.create, form.get("layout"), {"kind": "upload"}, settings, path,
+                                          _bool(form.get("activate", "true"), "activate"))
         finally:
             path.unlink(missing_ok=True)
     finally:
@@ -107,15 +91,13 @@ def list_jobs(limit: int = Query(50, ge=1, le=1000), layout: str | None = None,
 
 @router.get("/{job_id}", responses=ERRORS, summary="one job: state, progress, bundle, check figures, error")
 def get_job(job_id: str, svc: Adaptations = Depends(adaptations)) -> dict:
-    with domain_errors():
-        return svc.store.get(job_id).to_dict()
+    return svc.store.get(job_id).to_dict()
 
 
 @router.get("/{job_id}/events", responses=ERRORS, summary="the job's event log (after a sequence number)")
 def job_events(job_id: str, after: int = Query(0, ge=0), svc: Adaptations = Depends(adaptations)) -> dict:
-    with domain_errors():
-        svc.store.get(job_id)
-        return {"events": svc.store.events(job_id, after=after)}
+    svc.store.get(job_id)
+    return {"events": svc.store.events(job_id, after=after)}
 
 
 # The answer is plain text but its errors are the one JSON error body: declared per status, so
@@ -127,11 +109,9 @@ LOG_RESPONSES = {200: {"description": "the worker's output, its last `tail` line
 @router.get("/{job_id}/logs", responses=LOG_RESPONSES, summary="the worker's output")
 def job_logs(job_id: str, tail: int = Query(200, ge=1, le=10000),
              svc: Adaptations = Depends(adaptations)) -> PlainTextResponse:
-    with domain_errors():
-        return PlainTextResponse(svc.runner.logs(svc.store.get(job_id), tail))
+    return PlainTextResponse(svc.runner.logs(svc.store.get(job_id), tail))
 
 
 @router.delete("/{job_id}", status_code=202, responses=ERRORS, summary="cancel a job (its worker is stopped)")
 def cancel_job(job_id: str, svc: Adaptations = Depends(adaptations)) -> dict:
-    with domain_errors():
-        return svc.cancel(job_id).to_dict()
+    return svc.cancel(job_id).to_dict()

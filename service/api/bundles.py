@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import registry, require_admin, settings
+from service.api.deps import media_type, registry, require_admin, settings
 from service.config import Settings
 from service.errors import ServiceError
 from service.registry import Registry
@@ -46,7 +46,7 @@ def list_bundles(reg: Registry = Depends(registry)) -> BundleList:
              openapi_extra={"requestBody": BUNDLE_ARCHIVE_BODY})
 async def upload_bundle(request: Request, activate: bool = Query(False, description="activate it once stored"),
                         reg: Registry = Depends(registry), cfg: Settings = Depends(settings)) -> BundleInfo:
-    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    media = media_type(request.headers.get("content-type"))
     if media not in ARCHIVE_TYPES:
         raise ServiceError(415, "unsupported_media_type", f"expected the archive as an application/gzip body, got {media or 'none'!r}")
     fd, name = tempfile.mkstemp(dir=reg.tmp_dir, prefix="upload.", suffix=".tar.gz")

@@ -48,20 +48,23 @@ def require_admin(request: Request, credentials: HTTPAuthorizationCredentials | 
         raise ServiceError(403, "forbidden", "wrong admin token")
 
 
-def _media_type(request: Request) -> str:
-    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+def media_type(content_type: str | None) -> str:
+    """A Content-Type's media type, lower case, without its parameters ('' when none is sent):
+    a request's header or an uploaded part's."""
+    return (content_type or "").split(";")[0].strip().lower()
 
 
 def require_multipart(request: Request) -> None:
-    if _media_type(request) != "multipart/form-data":
+    media = media_type(request.headers.get("content-type"))
+    if media != "multipart/form-data":
         raise ServiceError(415, "unsupported_media_type",
-                           f"expected multipart/form-data (files view1, view2), got {_media_type(request) or 'none'!r}")
+                           f"expected multipart/form-data (files view1, view2), got {media or 'none'!r}")
 
 
 def require_json(request: Request) -> None:
-    if _media_type(request) != "application/json":
-        raise ServiceError(415, "unsupported_media_type",
-                           f"expected application/json, got {_media_type(request) or 'none'!r}")
+    media = media_type(request.headers.get("content-type"))
+    if media != "application/json":
+        raise ServiceError(415, "unsupported_media_type", f"expected application/json, got {media or 'none'!r}")
 
 
 async def json_object(request: Request) -> dict:

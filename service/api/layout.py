@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
 
-from service.adaptation import Adaptations, IntakeError
+from service.adaptation import Adaptations
 from service.api.deps import json_object, require_admin
-from service.errors import ServiceError
 from service.schemas import LAYOUT_BODY, ErrorBody
 
 router = APIRouter(prefix="/v1/layout", tags=["layout"])
@@ -28,7 +27,4 @@ def get_layout(svc: Adaptations = Depends(adaptations)) -> dict:
                         '"image_size2": [w, h]} | null}; the alarm starts over.')
 async def put_layout(request: Request, svc: Adaptations = Depends(adaptations)) -> dict:
     body = await json_object(request)
-    try:
-        return {**svc.set_layout(body), "alarm": svc.alarm_status()}
-    except IntakeError as exc:
-        raise ServiceError(exc.status, exc.code, exc.message, exc.field) from None
+    return {**svc.set_layout(body), "alarm": svc.alarm_status()}

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, Form, UploadFile
 from pydantic import WithJsonSchema
 
-from service.api.deps import pose_service, require_json, require_multipart, settings
+from service.api.deps import media_type, pose_service, require_json, require_multipart, settings
 from service.config import Settings
 from service.errors import ServiceError
 from service.pose import PoseRequest, PoseService, decode_base64, parse_box
@@ -33,7 +33,7 @@ IMAGE_PARTS = {"requestBody": {"content": {"multipart/form-data": {"encoding": {
 
 
 async def _read_upload(upload: UploadFile, field: str, limit: int) -> bytes:
-    content_type = (upload.content_type or "").split(";")[0].strip().lower()
+    content_type = media_type(upload.content_type)
     if content_type not in IMAGE_TYPES:
         raise ServiceError(415, "unsupported_media_type", f"{field}: expected a PNG or JPEG file, got {content_type!r}", field)
     if upload.size is not None and upload.size > limit:
