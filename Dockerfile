@@ -62,6 +62,7 @@ WORKDIR /app
 # The shipped bundle: a fresh data folder is seeded with it (service/config.py).
 COPY models/bundles /app/models/bundles
 COPY handpose /app/handpose
+COPY jobstore /app/jobstore
 COPY service /app/service
 # Bytecode now: at run time the non-root user cannot write it next to the sources.
 RUN python -m compileall -q /app
@@ -86,7 +87,8 @@ WORKDIR /app
 COPY models /app/models
 COPY handpose /app/handpose
 COPY adapter /app/adapter
-COPY service /app/service
+# The job store it shares with the service (jobstore/ imports neither side); no service/.
+COPY jobstore /app/jobstore
 RUN python -m compileall -q /app
 ENV S2DHAND_DATA_DIR=/data \
     S2DHAND_SHIPPED_BUNDLES_DIR=/app/models/bundles

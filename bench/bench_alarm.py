@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 from bench.common import machine, print_table, write_json  # noqa: E402
 from handpose.crop import crop_to_full  # noqa: E402
 from handpose.geometry import rotation_angle  # noqa: E402
-from service.alarm import AlarmConfig, LayoutAlarm  # noqa: E402
+from service.alarm import LayoutAlarm  # noqa: E402
+from service.config import AlarmConfig  # noqa: E402
 
 CAMS = ("top_left", "top_right")
 

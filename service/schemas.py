@@ -140,11 +140,11 @@ class Ready(BaseModel):
 
 # ----- request bodies of the routes that read the body themselves ---------------------------
 # (/v1/adaptations takes multipart or JSON, /v1/layout any JSON object, /v1/bundles the archive
-# itself), written out so the schema carries every rule the intake enforces (service/adaptation.py,
+# itself), written out so the schema carries every rule the intake enforces (service/intake.py, service/layout.py,
 # jobstore/adapt_settings.py): names, enums, ranges, shapes. What no JSON Schema can say (an archive that
 # unpacks into pairs, a bundle that verifies) is named by its media type.
 
-# A layout's or a data set's name (service/adaptation.py's _NAME): the first character is no
+# A layout's or a data set's name (service/intake.py's NAME): the first character is no
 # '.', so no name is '.', '..' or hidden.
 NAME = {"type": "string", "pattern": "^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"}
 _INT = lambda lo: {"type": "integer", "minimum": lo}  # noqa: E731
@@ -185,7 +185,7 @@ ADAPTATION_BODY = {"required": True, "content": {
             "layout": NAME, "source": {"const": "dataset", "description": "a folder under the data folder's datasets/"},
             "name": NAME, "settings": JOB_SETTINGS, "activate": {"type": "boolean", "default": True}}}]}}}}
 
-# A camera's numbers, px (service/adaptation.py's K_FOCAL_PX): focal lengths 1 to 1e6, the rest within 1e6.
+# A camera's numbers, px (service/layout.py's K_FOCAL_PX): focal lengths 1 to 1e6, the rest within 1e6.
 _FOCAL = {"type": "number", "minimum": 1, "maximum": 1e6}
 _PX = {"type": "number", "minimum": -1e6, "maximum": 1e6}
 _ROW = lambda *cells: {"type": "array", "prefixItems": list(cells), "items": False, "minItems": 3}  # noqa: E731

@@ -6,7 +6,8 @@ import pytest
 
 from handpose.geometry import axis_angle_to_matrix, rotation_angle
 from handpose.epipolar import epipolar_errors, translation_given_rotation
-from service.alarm import AlarmConfig, LayoutAlarm
+from service.alarm import LayoutAlarm
+from service.config import AlarmConfig
 
 K = np.array([[270.0, 0.0, 320.0], [0.0, 270.0, 240.0], [0.0, 0.0, 1.0]])
 
