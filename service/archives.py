@@ -70,7 +70,7 @@ def extract_archive(archive: Path, dest: Path, max_bytes: int, max_members: int,
     /v1/bundles/{id}/archive makes) is stripped. `noun` and `field` name the archive in the
     refusals ("pairs archive", "pairs")."""
     formats = ".tar or .zip" if zip_ok else "gzip-compressed tar"
-    unreadable = f"{noun} is not a readable {formats} archive"
+    unreadable = f"{field}: not a readable {formats} archive" if field else f"upload is not a {formats} archive"
     try:
         if zip_ok and zipfile.is_zipfile(archive):
             with zipfile.ZipFile(archive) as z:

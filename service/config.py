@@ -52,12 +52,15 @@ class AlarmConfig(BaseSettings):
     readapt: bool = Field(False, description="start a job on the recent pairs when the alarm fires")
     min_confidence: float = Field(0.05, ge=0, description="mean joint confidence (both views) for a request to count")
     threshold_deg: float = Field(8.0, gt=0, description="3D route: least shift of the windows' mean rotation, degrees")
-    epipolar_ratio: float = Field(1.6, gt=0, description="2D route: the recent median error must exceed ratio x reference + margin")
+    epipolar_ratio: float = Field(1.6, gt=0,
+                                  description="2D route: the recent median error must exceed ratio x reference + margin")
     epipolar_margin_px: float = Field(2.0, ge=0, description="2D route: the margin of that test, px")
-    confirm: int = Field(5, ge=1, description="consecutive confident requests over a threshold before the alarm is raised")
+    confirm: int = Field(5, ge=1,
+                         description="consecutive confident requests over a threshold before the alarm is raised")
     noise_z: float = Field(4.5, ge=0, description="3D route: the threshold in standard errors of the window mean")
-    stride_3d: int = Field(4, ge=1, description="the robust window mean (~10 ms) is recomputed every stride_3d requests")
-    min_joint_confidence: float = Field(0.0, ge=0, description="2D route: joints used need this confidence in both views")
+    stride_3d: int = Field(4, ge=1, description="the robust window mean (~10 ms) is recomputed every this many requests")
+    min_joint_confidence: float = Field(0.0, ge=0,
+                                        description="2D route: joints used need this confidence in both views")
 
 
 class Settings(BaseSettings):
