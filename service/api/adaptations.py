@@ -17,17 +17,13 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
 
 from service.adaptation import Adaptations
-from service.api.deps import json_object, media_type, require_admin
+from service.api.deps import adaptations, json_object, media_type, require_admin
 from service.errors import ServiceError
 from service.schemas import ADAPTATION_BODY, ErrorBody
 
 router = APIRouter(prefix="/v1/adaptations", tags=["adaptations"], dependencies=[Depends(require_admin)])
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
 LIST_ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 422)}
-
-
-def adaptations(request: Request) -> Adaptations:
-    return request.app.state.adaptations
 
 
 def _bool(value: Any, field: str) -> bool:

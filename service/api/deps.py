@@ -8,6 +8,7 @@ import hmac
 from fastapi import Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from service.adaptation import Adaptations
 from service.config import Settings
 from service.errors import ServiceError
 from service.pose import PoseService
@@ -24,6 +25,10 @@ def registry(request: Request) -> Registry:
 
 def pose_service(request: Request) -> PoseService:
     return request.app.state.pose
+
+
+def adaptations(request: Request) -> Adaptations:
+    return request.app.state.adaptations
 
 
 # Declared as a security scheme, so the OpenAPI schema says which operations need the token;

@@ -5,15 +5,11 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 
 from service.adaptation import Adaptations
-from service.api.deps import json_object, require_admin
+from service.api.deps import adaptations, json_object, require_admin
 from service.schemas import LAYOUT_BODY, ErrorBody
 
 router = APIRouter(prefix="/v1/layout", tags=["layout"])
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 403, 415, 422)}
-
-
-def adaptations(request: Request) -> Adaptations:
-    return request.app.state.adaptations
 
 
 @router.get("", summary="the registered layout and whether it looks changed (and since when)")
