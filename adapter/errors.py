@@ -36,6 +36,15 @@ class PlacementError(AdapterError):
     (adapter.data.scenes): the rig's cameras do not look at the hand's working volume."""
 
 
+class JobFailed(AdapterError):
+    """A re-adaptation job that cannot go on (adapter/worker.py); ``code`` is machine-readable
+    (kept in the job's error as "code: message")."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
 class TrainingError(AdapterError, FloatingPointError):
     """A run that cannot go on: non-finite predictions, or an epoch without one finite step.
     The last saved state is named in the message."""

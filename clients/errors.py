@@ -235,7 +235,7 @@ class NoPreviousBundle(Conflict):
     code = "no_previous_bundle"
 
 
-# adaptations and layout (service/adaptation.py, service/jobs.py)
+# adaptations and layout (service/intake.py, service/adaptation.py, jobstore/)
 class InvalidLayout(BadInput):
     """The service answered code 'invalid_layout'."""
     code = "invalid_layout"

@@ -138,7 +138,7 @@ class ActiveBundle:
 TERMINAL_STATES = ("done", "rejected", "failed", "cancelled")
 
 
-# The service's job record as it answers it (service/jobs.py): the client imports nothing of the
+# The service's job record as it answers it (jobstore/job.py): the client imports nothing of the
 # service, and tests/test_clients_contract.py checks the two agree, so the duplicate-code check
 # leaves this copy be.
 # pylint: disable=duplicate-code
