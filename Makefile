@@ -22,7 +22,7 @@ run: $(STAMP)
 
 # ruff (rules and their exceptions in pyproject.toml) over the product and the tests, then pylint's
 # duplicate-code check (six or more similar lines between two modules) over the product.
-PRODUCT := handpose adapter service clients bench $(wildcard diagnostics)
+PRODUCT := handpose adapter service clients jobstore bench diagnostics
 LINTED := $(PRODUCT) tests
 
 lint: $(STAMP)

@@ -30,27 +30,51 @@ import copy
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
 from adapter import s2dhand
-from adapter.checkpoint import (ADAPT_SETTINGS_ADDED, completed_record, file_sha256, load_checkpoint,
-                               read_checkpoint, save_checkpoint, settings_differ)
+from adapter.checkpoint import (
+    ADAPT_SETTINGS_ADDED,
+    completed_record,
+    file_sha256,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+    settings_differ,
+)
 from adapter.cli import parse_resumable, setting
 from adapter.data.pairs import MAX_SKIPPED
 from adapter.detnet import DetNet
 from adapter.errors import ConfigError, StaleStateError, TrainingError
 from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, make_targets
 from adapter.pairset import PairSet, load_pairs, open_pairs, pairs_fingerprint
-from adapter.runtime import PRECISIONS, PrecisionChoice, choose_precision, maybe_compile, precision_trial, \
-    resolve_device, resumed_precision, step_loss
-from adapter.teacher import (WEIGHTS_3D, TeacherView, check_weight_3d, ema_update, in_camera, initial_rotation_from,
-                             target_weights, teacher_predict, to_ray)
+from adapter.runtime import (
+    PRECISIONS,
+    PrecisionChoice,
+    choose_precision,
+    maybe_compile,
+    precision_trial,
+    resolve_device,
+    resumed_precision,
+    step_loss,
+)
+from adapter.teacher import (
+    WEIGHTS_3D,
+    TeacherView,
+    check_weight_3d,
+    ema_update,
+    in_camera,
+    initial_rotation_from,
+    target_weights,
+    teacher_predict,
+    to_ray,
+)
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch
 from handpose.bundle import json_safe
 from handpose.crop import LABEL_FRAMES

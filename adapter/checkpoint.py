@@ -8,8 +8,8 @@ repeated run compares equal to its fresh record."""
 from __future__ import annotations
 
 import os
-from dataclasses import replace
 from collections.abc import Iterable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 

@@ -21,9 +21,10 @@ Parameter names are part of the checkpoint format: renaming a module is a breaki
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, Mapping, NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import nn
@@ -59,7 +60,7 @@ class DetNetConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "DetNetConfig":
+    def from_dict(cls, d: Mapping) -> DetNetConfig:
         d = dict(d)
         # Configurations written before the read-out was a setting were trained, measured and
         # exported with the argmax read-out; they keep it.

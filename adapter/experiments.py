@@ -36,7 +36,6 @@ from adapter.cli import add_config_arguments, config_from_args
 from adapter.errors import StaleStateError
 from adapter.evaluate import evaluate_pair, predict_split
 
-
 # Each table's variants: overrides of the adaptation config (the paper's defaults otherwise).
 VARIANTS: dict[str, dict[str, dict]] = {
     "table2": {"": {}},

@@ -30,8 +30,7 @@ from typing import Any
 import numpy as np
 
 from handpose.crop import crop_image, normalise_image
-from handpose.presence import (HandPresence, fit_presence, pick_threshold, presence_features,
-                               presence_rates)
+from handpose.presence import HandPresence, fit_presence, pick_threshold, presence_features, presence_rates
 
 CALIBRATION, HELD_OUT = "calibration", "held_out"
 REAL_SOURCES = ("capture", "stb")
@@ -54,7 +53,7 @@ class PresenceCrops:
         return int(len(self.crops))
 
     @staticmethod
-    def join(parts: list["PresenceCrops"]) -> "PresenceCrops":
+    def join(parts: list[PresenceCrops]) -> PresenceCrops:
         return PresenceCrops(*(np.concatenate([getattr(p, k) for p in parts])
                                for k in ("crops", "mirrored", "hand", "source", "fold")))
 
@@ -92,7 +91,14 @@ def capture_crops(rng: np.random.Generator, every: int = 2) -> PresenceCrops | N
     ../shared's capture is not on this machine."""
     from adapter.data.datasets import DataError
     from adapter.data.loading import read_image
-    from adapter.data.real_pairs import available_frames, capture_npz, detector_boxes, image_path, images_dir, load_capture
+    from adapter.data.real_pairs import (
+        available_frames,
+        capture_npz,
+        detector_boxes,
+        image_path,
+        images_dir,
+        load_capture,
+    )
 
     if not capture_npz().is_file() or not images_dir().is_dir():
         return None

@@ -34,8 +34,16 @@ from adapter.cli import parse_resumable, setting
 from adapter.detnet import build_detnet
 from adapter.loss import WEIGHTS, LossTerms, LossWeights, Targets, detnet_loss, make_targets
 from adapter.probe import PooledProbe, probe_loss, trunk_features
-from adapter.runtime import PRECISIONS, autocast, choose_precision, maybe_compile, precision_trial, resolve_device, \
-    resumed_precision, step_loss
+from adapter.runtime import (
+    PRECISIONS,
+    autocast,
+    choose_precision,
+    maybe_compile,
+    precision_trial,
+    resolve_device,
+    resumed_precision,
+    step_loss,
+)
 from adapter.training import Schedule, epoch_batches, run_epochs, steps_per_epoch, stop_on_signal
 from handpose.crop import LABEL_FRAMES
 from handpose.geometry import bone_length

@@ -9,8 +9,8 @@ location maps at the same compute, the maps are the bottleneck. DetNet itself is
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import torch
 from torch import nn
@@ -31,7 +31,7 @@ class PooledProbe(nn.Module):
                                  nn.Linear(hidden, 3 * NUM_JOINTS))
 
     @classmethod
-    def for_model(cls, model: DetNet, **kw) -> "PooledProbe":
+    def for_model(cls, model: DetNet, **kw) -> PooledProbe:
         """A probe sized for this DetNet's trunk output (its `squeeze` channels)."""
         return cls(model.cfg.squeeze, **kw)
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import torch
 from tqdm import tqdm
@@ -71,7 +71,7 @@ class Schedule:
     save_every: int = 0
 
     @classmethod
-    def of(cls, cfg, n_items: int, start_epoch: int = 0, start_step: int = 0) -> "Schedule":
+    def of(cls, cfg, n_items: int, start_epoch: int = 0, start_step: int = 0) -> Schedule:
         """The schedule of a training config (any with batch_size, seed, epochs, stop_after,
         save_every: AdaptConfig, PretrainConfig) over `n_items`, from a resumed position."""
         return cls(n_items, cfg.batch_size, cfg.seed, cfg.epochs, start_epoch, start_step, cfg.stop_after,

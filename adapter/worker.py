@@ -36,10 +36,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import jobstore as J
 from adapter.checkpoint import legacy_precision
 from adapter.errors import JobFailed
-from handpose.bundle import read_manifest, verify_bundle, write_check
-import jobstore as J
+from handpose.bundle import verify_bundle, write_check
 from jobstore import Job, JobStore
 
 MIN_PAIRS = 16  # below this the held-out fifth says nothing
@@ -105,9 +105,8 @@ def _stopped(store: JobStore, job_id: str) -> str:
 
 def _run(store: JobStore, job: Job, spec: dict) -> str:
     from adapter.adapt import AdaptConfig, PairSet, adapt, load_pairs
-    from adapter.check import read_crop_affines, run_check, split_holdout
+    from adapter.check import parse_intrinsics, read_crop_affines, run_check, split_holdout
     from adapter.data.datasets import FolderPairDataset
-    from adapter.check import parse_intrinsics
     from adapter.export.crops import data_parity_crops
     from adapter.export.sources import project_source
     from adapter.export.write import make_bundle_id, write_bundle

@@ -9,7 +9,6 @@ data set under data/, no ../shared). Each prints a table and writes bench/result
 
 from __future__ import annotations
 
-import importlib
 import pkgutil
 import subprocess
 import sys

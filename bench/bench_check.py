@@ -45,10 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from adapter.adapt import load_pairs
-    from adapter.teacher import initial_rotation_from
     from adapter.check import CheckRule, decide, label_free_figures, predict_views
     from adapter.checkpoint import load_checkpoint
     from adapter.data.datasets import PairDataset, camera_pairs
+    from adapter.teacher import initial_rotation_from
     from handpose.crop import crop_to_full
     from handpose.geometry import axis_angle_to_matrix
     from handpose.metrics import dual_m, mono_m

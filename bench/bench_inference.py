@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime
     import torch
 
-    from adapter.detnet import config_for, DetNet, count_macs
+    from adapter.detnet import DetNet, config_for, count_macs
 
     info |= {"torch": torch.__version__, "onnxruntime": onnxruntime.__version__}
     bundles = bench_bundles(a.trunks, a.data)

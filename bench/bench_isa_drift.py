@@ -4,7 +4,7 @@
     .venv/bin/python -m bench.bench_isa_drift --only native aten-default
     .venv/bin/python -m bench.bench_isa_drift --record     # every setting; rewrites the drift files
 
-The reproducibility tests (tests/test_render_reference.py, tests/test_adapt_log.py) compare a
+The reproducibility tests (tests/adapter/test_render_reference.py, tests/adapter/test_adapt_log.py) compare a
 recomputation to outputs recorded on one machine. Another CPU runs other kernels: numpy's
 SIMD exp and sin, OpenBLAS's and MKL's GEMM and LAPACK, oneDNN's convolutions, ATen's
 vectorised loops, OpenCV's resampling. Each library can be told to use fewer instruction-set
@@ -60,8 +60,8 @@ def emit(out: Path) -> None:
     out/render.npz and out/adapt_log.json."""
     import torch
 
-    from tests.test_adapt_log import run_tiny
-    from tests.test_render_reference import render_outputs
+    from tests.adapter.test_adapt_log import run_tiny
+    from tests.adapter.test_render_reference import render_outputs
 
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as d:
@@ -92,9 +92,10 @@ def kernels(torch) -> dict[str, str]:
 
 def measure(name: str, env: dict[str, str], work: Path) -> dict:
     """One setting: recompute in a fresh process, compare to the recorded fixtures."""
-    from tests.drift import ImageDrift, json_float_drifts
-    from tests.test_adapt_log import FIXTURE as LOG_FIXTURE, comparable_fixture
-    from tests.test_render_reference import drifts, load_fixture
+    from tests.adapter.test_adapt_log import FIXTURE as LOG_FIXTURE
+    from tests.adapter.test_adapt_log import comparable_fixture
+    from tests.adapter.test_render_reference import drifts, load_fixture
+    from tests.support.drift import ImageDrift, json_float_drifts
 
     out = work / name
     t0 = time.perf_counter()
@@ -167,8 +168,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def record(rows: list[dict]) -> None:
     """The largest drift over the settings, beside each fixture, for its test's tolerances."""
-    from tests.test_adapt_log import DRIFT as LOG_DRIFT_FILE
-    from tests.test_render_reference import DRIFT as RENDER_DRIFT_FILE
+    from tests.adapter.test_adapt_log import DRIFT as LOG_DRIFT_FILE
+    from tests.adapter.test_render_reference import DRIFT as RENDER_DRIFT_FILE
 
     made = {"command": "python -m bench.bench_isa_drift --record", "machine": machine(),
             "settings": {r["setting"]: r["env"] for r in rows}}

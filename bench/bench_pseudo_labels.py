@@ -38,11 +38,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from scipy.optimize import minimize  # noqa: E402
 
-from adapter.s2dhand import (attention_merge, initial_rotation, pseudo_labels, rgr_objective,  # noqa: E402
-                             rotation_refine)
+from adapter.s2dhand import attention_merge, initial_rotation, pseudo_labels, rgr_objective, rotation_refine  # noqa: E402
 from bench.common import machine, print_table, write_json  # noqa: E402
 from handpose.geometry import axis_angle_to_matrix, kabsch, rotation_angle  # noqa: E402
 

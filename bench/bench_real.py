@@ -49,14 +49,33 @@ import numpy as np
 
 from adapter.data.real_pairs import images_dir
 from adapter.paths import REPO_ROOT as ROOT
-from adapter.real_eval.capture import (PAIRS, TRAIN_FRAMES, load_capture_set, mediapipe_fused_predictions,
-                                       mediapipe_predictions)
-from adapter.real_eval.models import SHIPPED, adapted_name, adapted_runs, distill_records, method_name, \
-    run_dir, source_models
+from adapter.real_eval.capture import (
+    PAIRS,
+    TRAIN_FRAMES,
+    load_capture_set,
+    mediapipe_fused_predictions,
+    mediapipe_predictions,
+)
+from adapter.real_eval.models import (
+    SHIPPED,
+    adapted_name,
+    adapted_runs,
+    distill_records,
+    method_name,
+    run_dir,
+    source_models,
+)
 from adapter.real_eval.page import CAVEAT, DISTILL_CAVEAT, markdown, write_page
 from adapter.real_eval.predict import model_predictions
-from adapter.real_eval.report import adaptation_means, adaptation_record, adaptation_rows, carried, commands, \
-    mean_over_pairs, run_log
+from adapter.real_eval.report import (
+    adaptation_means,
+    adaptation_record,
+    adaptation_rows,
+    carried,
+    commands,
+    mean_over_pairs,
+    run_log,
+)
 from adapter.real_eval.rows import camera_table, pair_table
 from adapter.real_eval.sets import RealSet, frames_subsets
 from adapter.real_eval.side_sets import stb_row, synthetic_row, synthetic_splits

@@ -1,6 +1,6 @@
 """Synthetic camera pairs with realistic hand predictions, to measure the estimators of
 handpose.rotation (and the coverage of their predicted error) where no real pair exists yet:
-research code for bench.bench_rotation_sweep and tests/test_rotation_quality.py, not the product's.
+research code for bench.bench_rotation_sweep and tests/handpose/test_rotation_quality.py, not the product's.
 
 A procedural 21-joint hand (palm, five articulated fingers) moves smoothly (sums of
 sinusoids in position, orientation and finger flexion) in front of two cameras; view 2 may

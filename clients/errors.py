@@ -109,7 +109,7 @@ class InternalError(ServiceError):
 
 
 # One class per code the service can answer (service/errors.py, the registry, the adaptation
-# intake, the jobs store); tests/test_clients.py checks none is missing.
+# intake, the jobs store); tests/clients/test_client.py checks none is missing.
 
 
 # images and boxes (service/engine.py)

@@ -1,7 +1,7 @@
 """Typed results of the HTTP API: frozen dataclasses built from the service's JSON.
 
 The field names and types mirror service/schemas.py (pose, bundles, health) and the JSON the
-adaptation and layout routes answer with; tests/test_clients_contract.py checks them against
+adaptation and layout routes answer with; tests/clients/test_contract.py checks them against
 the service's OpenAPI schema and live answers, so the two cannot drift. Plain lists (no numpy):
 `joints_mm` is (21, 3) mm, wrist-aligned, the named camera's frame; `uv_px` is (21, 2) px."""
 
@@ -139,7 +139,7 @@ TERMINAL_STATES = ("done", "rejected", "failed", "cancelled")
 
 
 # The service's job record as it answers it (jobstore/job.py): the client imports nothing of the
-# service, and tests/test_clients_contract.py checks the two agree, so the duplicate-code check
+# service, and tests/clients/test_contract.py checks the two agree, so the duplicate-code check
 # leaves this copy be.
 # pylint: disable=duplicate-code
 @dataclass(frozen=True)

@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 from adapter.adapt import AdaptConfig, LabelFn, adapt
-from adapter.teacher import WEIGHTS_3D, TeacherView
 from adapter.checkpoint import load_checkpoint
 from adapter.evaluate import evaluate_pair, predict_split, true_rotation
 from adapter.loss import location_targets
+from adapter.teacher import WEIGHTS_3D, TeacherView
 
 DEFAULT_CHECKPOINT = "models/pretrained/detnet_light_indomain.pt"
 OUT_DIR = Path("docs/results/diagnostics")

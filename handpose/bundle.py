@@ -124,7 +124,7 @@ class Manifest:
         return {**self.extra, **d}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: Path | None = None) -> "Manifest":
+    def from_dict(cls, d: dict[str, Any], source: Path | None = None) -> Manifest:
         """Build and check a Manifest from parsed JSON; BundleError names `source` and the field."""
         where = str(source) if source is not None else "manifest"
 

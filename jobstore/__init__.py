@@ -23,8 +23,23 @@ The package's names are gathered here, so both sides read ``import jobstore as J
 
 from jobstore.adapt_settings import HOLDOUT_EVERY, SETTINGS, adaptation_pairs, batch_refusal, validate_settings
 from jobstore.errors import JobError, JobNotFound, LayoutBusy, SchemaError, SettingsError, TransitionError
-from jobstore.job import (CANCELLED, CHECKING, DONE, EXPORTING, FAILED, INTERRUPTED, LIVE, NEXT, QUEUED, REJECTED,
-                          RUNNING, STATES, TERMINAL, WORKING, Job)
+from jobstore.job import (
+                          CANCELLED,
+                          CHECKING,
+                          DONE,
+                          EXPORTING,
+                          FAILED,
+                          INTERRUPTED,
+                          LIVE,
+                          NEXT,
+                          QUEUED,
+                          REJECTED,
+                          RUNNING,
+                          STATES,
+                          TERMINAL,
+                          WORKING,
+                          Job,
+)
 from jobstore.store import SCHEMA_VERSION, JobStore, worker_name
 
 __all__ = ["HOLDOUT_EVERY", "SETTINGS", "adaptation_pairs", "batch_refusal", "validate_settings", "JobError",

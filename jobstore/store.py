@@ -11,9 +11,10 @@ import socket
 import sqlite3
 import time
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from handpose.clock import utc_now
 from jobstore.errors import JobNotFound, LayoutBusy, SchemaError, TransitionError

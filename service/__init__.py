@@ -1,1 +1,1 @@
-"""Online side (FastAPI + ONNX Runtime): must never import torch (tests/test_boundaries.py)."""
+"""Online side (FastAPI + ONNX Runtime): must never import torch (tests/project/test_boundaries.py)."""

@@ -29,8 +29,8 @@ from handpose.bundle import read_manifest, write_json_atomic
 from handpose.clock import utc_now
 from jobstore import Job, JobStore, validate_settings
 from service.alarm import LayoutAlarm
-from service.config import AlarmConfig, JobSettings
 from service.archives import ArchiveError
+from service.config import AlarmConfig, JobSettings
 from service.intake import NAME, IntakeError, count_pairs, take_pairs
 from service.layout import parse_layout
 from service.recent import RecentPairs

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from handpose.clock import utc_now
-from handpose.geometry import kabsch, rotation_angle
 from handpose.epipolar import epipolar_errors, translation_given_rotation
+from handpose.geometry import kabsch, rotation_angle
 from handpose.rotation import robust_mean_rotation
 from service.config import AlarmConfig
 

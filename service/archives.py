@@ -12,9 +12,10 @@ from __future__ import annotations
 import re
 import tarfile
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import IO, Callable
+from typing import IO
 
 CHUNK = 1 << 20
 

@@ -1,6 +1,6 @@
 """The ONNX Runtime engine: runs a model bundle (handpose/bundle.py) on image pairs.
 
-numpy + OpenCV + onnxruntime only: no torch, no FastAPI (tests/test_boundaries.py).
+numpy + OpenCV + onnxruntime only: no torch, no FastAPI (tests/project/test_boundaries.py).
 
     engine = Engine.load("models/bundles/<id>")
     [out] = engine.predict([PairInput(image1, image2, box1, box2, left=False)])
@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -250,7 +250,7 @@ class Engine:
         self.presence = manifest.presence()  # FALLBACK for a schema-1 bundle (handpose.bundle)
 
     @classmethod
-    def load(cls, bundle_dir: str | Path, options: EngineOptions | None = None) -> "Engine":
+    def load(cls, bundle_dir: str | Path, options: EngineOptions | None = None) -> Engine:
         """Verify the bundle (schema, every sha256) and open its graph; the graph's input and
         output names must be the manifest's. Raises BundleError naming the file."""
         import onnxruntime as ort

@@ -25,8 +25,16 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from handpose.bundle import (MANIFEST, BundleError, Manifest, manifest_sha256, read_check, read_manifest, verify_bundle,
-                             write_json_atomic)
+from handpose.bundle import (
+    MANIFEST,
+    BundleError,
+    Manifest,
+    manifest_sha256,
+    read_check,
+    read_manifest,
+    verify_bundle,
+    write_json_atomic,
+)
 from handpose.clock import utc_now
 from service.archives import extract_archive
 from service.engine import Engine, EngineOptions

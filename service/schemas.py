@@ -15,7 +15,7 @@ BoxSource = Literal["request", "stream", "full_image"]
 # box_outside_image, and the contract test's generators draw boxes inside their images.
 BoxList = Annotated[list[float], Field(min_length=4, max_length=4)]
 # The schema's format name of a base64 image: that the bytes decode as a PNG or JPEG is beyond
-# JSON Schema too (400 image_undecodable); tests/schemathesis_hooks.py generates such values.
+# JSON Schema too (400 image_undecodable); tests/support/schemathesis_hooks.py generates such values.
 IMAGE_BASE64 = {"format": "image-base64"}
 # Wrist -> middle MCP: no human hand's is under 10 mm (a newborn's is about 25), so a smaller
 # number is a unit mistake, refused rather than answered with joints a million times too small.

@@ -20,13 +20,24 @@ mismatched files raise `DataError` naming the file. Callers import from here.
 
 from __future__ import annotations
 
-from .assemblyhands import (ASSEMBLYHANDS_TO_PROJECT, AssemblyHandsDataset,
-                            AssemblyHandsPairDataset, assemblyhands_to_project)
-from .generated import (REQUIRED_ANNOTATIONS, PairDataset, SingleViewDataset, camera_pairs,
-                        headset_cameras, load_annotations, read_meta, rig_relative_rotation)
+from .assemblyhands import (
+                            ASSEMBLYHANDS_TO_PROJECT,
+                            AssemblyHandsDataset,
+                            AssemblyHandsPairDataset,
+                            assemblyhands_to_project,
+)
+from .generated import (
+                            REQUIRED_ANNOTATIONS,
+                            PairDataset,
+                            SingleViewDataset,
+                            camera_pairs,
+                            headset_cameras,
+                            load_annotations,
+                            read_meta,
+                            rig_relative_rotation,
+)
 from .loading import DataError, load_json, mirror_image, mirror_labels, read_image, to_tensor, view_crop
-from .pairs import (IMAGE_EXTENSIONS, MAX_SKIPPED, FolderPairDataset, SkippedPair,
-                    VideoPairDataset, load_boxes)
+from .pairs import IMAGE_EXTENSIONS, MAX_SKIPPED, FolderPairDataset, SkippedPair, VideoPairDataset, load_boxes
 
 __all__ = ["ASSEMBLYHANDS_TO_PROJECT", "IMAGE_EXTENSIONS", "MAX_SKIPPED",
            "REQUIRED_ANNOTATIONS", "AssemblyHandsDataset", "AssemblyHandsPairDataset",

@@ -44,7 +44,7 @@ class Primitives:
         if self.flat_mode is None:
             self.flat_mode = np.zeros(len(self.ra), dtype=np.int64)
 
-    def transform(self, R: np.ndarray, t: np.ndarray) -> "Primitives":
+    def transform(self, R: np.ndarray, t: np.ndarray) -> Primitives:
         """Rigid transform x -> R x + t of every primitive."""
         return Primitives(self.pa @ R.T + t, self.pb @ R.T + t, self.ra, self.rb,
                           self.part, self.albedo, self.flat_axis @ R.T, self.flat_mode)
@@ -53,7 +53,7 @@ class Primitives:
         return len(self.ra)
 
     @staticmethod
-    def concat(items: list["Primitives"]) -> "Primitives":
+    def concat(items: list[Primitives]) -> Primitives:
         return Primitives(np.concatenate([p.pa for p in items]),
                           np.concatenate([p.pb for p in items]),
                           np.concatenate([p.ra for p in items]),

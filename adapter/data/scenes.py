@@ -16,8 +16,15 @@ from adapter.errors import PlacementError
 from handpose.geometry import axis_angle_to_matrix
 from handpose.skeleton import mirror_joints
 
-from .hand_model import (HandShape, egocentric_orientation, egocentric_position,
-                         place, random_rotation, sample_pose, sample_shape)
+from .hand_model import (
+    HandShape,
+    egocentric_orientation,
+    egocentric_position,
+    place,
+    random_rotation,
+    sample_pose,
+    sample_shape,
+)
 from .hand_surface import hand_primitives
 from .raycast import FOREARM, OBJECT, SLEEVE, Primitives
 from .render import Scene

@@ -13,7 +13,6 @@ import numpy as np
 
 from .raycast import FOREARM, SKIN, Primitives, unit
 
-
 SKIN_TONES = np.array([  # RGB in [0, 1], light to dark
     [0.96, 0.80, 0.69], [0.91, 0.72, 0.60], [0.84, 0.63, 0.50], [0.74, 0.53, 0.40],
     [0.60, 0.42, 0.30], [0.46, 0.31, 0.22], [0.34, 0.23, 0.16],

@@ -20,9 +20,21 @@ from adapter.export.int8 import int8_change, quantize_int8
 from adapter.export.parity import cpu_session, parity_report, run_session, torch_reference
 from adapter.export.sources import Source
 from adapter.presence import PresenceCrops, default_presence_crops, measure_presence
-from handpose.bundle import (CHECKPOINT_FILE, INPUTS, MANIFEST, MODEL_FILE, OUTPUTS, SCHEMA_VERSION,
-                             BundleError, Manifest, json_safe, rotation_fields, valid_bundle_id,
-                             verify_bundle, write_json_atomic)
+from handpose.bundle import (
+    CHECKPOINT_FILE,
+    INPUTS,
+    MANIFEST,
+    MODEL_FILE,
+    OUTPUTS,
+    SCHEMA_VERSION,
+    BundleError,
+    Manifest,
+    json_safe,
+    rotation_fields,
+    valid_bundle_id,
+    verify_bundle,
+    write_json_atomic,
+)
 from handpose.clock import utc_now
 from handpose.crop import HEATMAP_SIZE, INPUT_SIZE, NORMALISATION
 from handpose.skeleton import JOINT_NAMES, REFERENCE_BONE

@@ -13,8 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from adapter.data.real_pairs import (Capture, Reference, available_frames, crop_frame, images_dir, load_capture,
-                                     mediapipe_world, triangulated_reference)
+from adapter.data.real_pairs import (
+    Capture,
+    Reference,
+    available_frames,
+    crop_frame,
+    images_dir,
+    load_capture,
+    mediapipe_world,
+    triangulated_reference,
+)
 from adapter.real_eval.sets import RealSet
 
 PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))

@@ -11,15 +11,22 @@ from service.api.deps import media_type, pose_service, require_json, require_mul
 from service.config import Settings
 from service.errors import ServiceError
 from service.pose import PoseRequest, PoseService, decode_base64, parse_box
-from service.schemas import (HAND_SCALE_MM, ErrorBody, Hand, PoseBatchRequest, PoseBatchResponse, PoseJSONRequest,
-                             PoseResponse)
+from service.schemas import (
+    HAND_SCALE_MM,
+    ErrorBody,
+    Hand,
+    PoseBatchRequest,
+    PoseBatchResponse,
+    PoseJSONRequest,
+    PoseResponse,
+)
 
 router = APIRouter(prefix="/v1", tags=["pose"])
 ERRORS = {status: {"model": ErrorBody} for status in (400, 413, 415, 422, 503)}
 IMAGE_TYPES = {"image/png", "image/jpeg", "image/jpg", "application/octet-stream", ""}
 # A form field is text or absent, never null: the schema says so (FastAPI would write
 # anyOf [string, null], and a generator sends the text 'null'). A box's order and its overlap
-# with the image are beyond JSON Schema (format "box": tests/schemathesis_hooks.py draws them).
+# with the image are beyond JSON Schema (format "box": tests/support/schemathesis_hooks.py draws them).
 BOX_FIELD = WithJsonSchema({"type": "string", "format": "box",
                             "description": "hand box: 'x0,y0,x1,y1' px (or a JSON list), x1 > x0, y1 > y0, overlapping the image; empty: none"})
 SCALE_FIELD = WithJsonSchema({"type": "number", "minimum": HAND_SCALE_MM["ge"], "maximum": HAND_SCALE_MM["le"],
