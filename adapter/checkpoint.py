@@ -82,7 +82,7 @@ def trained_frame(payload: dict) -> str:
 
 # --------------------------------------------------------------------------- older records
 
-# adapter.adapt.AdaptConfig's settings added after runs were first recorded: a config record
+# adapter.adapt_config.AdaptConfig's settings added after runs were first recorded: a config record
 # without one ran as its default (completed_record).
 ADAPT_SETTINGS_ADDED = ("weight_3d", "loss_heatmap", "loss_delta", "loss_location", "bone_norm", "freeze_bn",
                         "save_every", "max_skipped", "device", "compile", "threads", "frame", "loss_readout")
@@ -112,7 +112,7 @@ def completed_record(record: dict, defaults: dict, added: Iterable[str]) -> dict
 
 
 def settings_differ(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """The settings in which a stored config record (completed: adapter.adapt.stored_config)
+    """The settings in which a stored config record (completed: adapter.adapt_config.stored_config)
     and a wanted one differ, less `ignore` and where the run is computed (HOW_RUN). A wanted
     precision "auto" matches any stored one: the stored run's choice is what auto resumes with."""
     skip = set(ignore) | set(HOW_RUN)
