@@ -217,12 +217,12 @@ def test_async_client_same_answers(server, tmp_path):
 
 # --------------------------------------------------------------------------- errors
 def _codes_in_service() -> set[str]:
-    """Every error code the service's source can answer with (the literal codes of its error
-    classes and raises, and the tables of service/errors.py)."""
+    """Every error code the service can answer with: every domain code service/errors.py gives a
+    status (the job store's among them), the HTTP codes, and the literal codes of the service's
+    own raises."""
     from service import errors as SE
 
-    codes = set(SE.IMAGE_STATUS) | set(SE.REGISTRY_STATUS) | set(SE.HTTP_CODES.values()) | {"internal", "field_missing",
-                                                                                              "invalid_request"}
+    codes = set(SE.STATUS) | set(SE.HTTP_CODES.values()) | {"internal", "field_missing", "invalid_request"}
     pattern = re.compile(r'(?:ServiceError|IntakeError|RegistryError|ImageError)\(\s*(?:\d+,\s*)?"([a-z_]+)"'
                          r'|^\s+code = "([a-z_]+)"', re.M)
     for path in (ROOT / "service").rglob("*.py"):
