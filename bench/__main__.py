@@ -20,8 +20,8 @@ NEEDS = {"bench_precision": "a generated source set (--data data/source)",
          "bench_rotation": "../shared/data/multiview_real (or a PATH.npz)",
          "bench_real": "../shared/data/real_pairs and multiview_real",
          "bench_inference": "a generated headset set (--data data/h1)",
-         "bench_check": "a generated headset set (--data data/h2_tiny: .venv/bin/python -m adapter.data synth --domain headset "
-                        "--rig rigs/headset2.json --frames 60 --out data/h2_tiny)"}
+         "bench_check": "a generated headset set (--data data/h2_tiny: .venv/bin/python -m adapter.data synth "
+                        "--domain headset --rig rigs/headset2.json --frames 60 --out data/h2_tiny)"}
 
 
 def benchmarks() -> list[str]:

@@ -54,7 +54,8 @@ def render(out: Path, spec: dict, frames: int, seed: int) -> Path:
     from adapter.data.synth import Config, generate
 
     if not (out / "meta.json").exists():
-        generate(Config(domain="headset", out=out, seed=seed, rig=spec, splits={"test": frames}, workers=1), progress=False)
+        generate(Config(domain="headset", out=out, seed=seed, rig=spec, splits={"test": frames}, workers=1),
+                 progress=False)
     return out
 
 
@@ -101,7 +102,8 @@ def run_alarm(streams: list[tuple[dict, np.ndarray]], r: np.ndarray, intr, windo
     for p, idx in streams:
         for i in idx:
             n += 1
-            alarm.observe(p["joints1"][i], p["joints2"][i], p["conf1"][i], p["conf2"][i], p[uv + "1"][i], p[uv + "2"][i])
+            alarm.observe(p["joints1"][i], p["joints2"][i], p["conf1"][i], p["conf2"][i],
+                          p[uv + "1"][i], p[uv + "2"][i])
             if alarm.changed:
                 return n, alarm
     return None, alarm
@@ -142,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     false = {"3d": 0, "2d": 0, "2d_true_peaks": 0}
     orders = 5
     shifts = {"3d": [], "2d_epipolar_px": [], "2d_reference_px": None}
-    for o in range(orders):
+    for _o in range(orders):
         idx = rng.permutation(a.frames)
         for route, k, uv in (("3d", None, "uv"), ("2d", intr, "uv"), ("2d_true_peaks", intr, "uv_true")):
             n, alarm = run_alarm([(base, idx)], r_true, k, a.window, uv)

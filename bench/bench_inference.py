@@ -178,7 +178,8 @@ def accuracy(bundles: dict[str, Path], data: Path) -> dict:
         r = int(ds.rows[i])
         img = cv2.cvtColor(cv2.imread(str(Path(data) / str(ds.ann["image"][r])), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         items.setdefault(str(ds.ann["camera"][r]), []).append(
-            (int(ds.ann["frame"][r]), img, str(ds.ann["side"][r]) == "left", ds.ann["joints_cam"][r].astype(np.float64)))
+            (int(ds.ann["frame"][r]), img, str(ds.ann["side"][r]) == "left",
+             ds.ann["joints_cam"][r].astype(np.float64)))
     box = np.array([-0.5, -0.5, 127.5, 127.5])
     res: dict = {"data": str(data), "split": "test", "crops": len(ds)}
     for name, path in bundles.items():
@@ -223,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(worker(a.worker, a.bundle, a.batches, a.seconds, json.loads(a.options))))
         return 0
     info = machine()
-    info["cpu_model"] = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    info["cpu_model"] = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                              if ln.startswith("model name")), "?")
     info["note"] = "other work shared the machine (2 cores for several sessions); see load_1min"
     import onnxruntime
     import torch
@@ -239,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         floor_ms = 2 * 2 * macs / (gemm["gflops"] * 1e9) * 1000.0  # 2 views x 2 FLOP per MAC
         batches = a.batches if trunk == "light" else a.faithful_batches
         seconds = a.seconds if trunk == "light" else a.seconds / 3
-        for engine, kind, prec in (("torch eager", "torch", "fp32"), ("ORT fp32", "ort", "fp32"), ("ORT int8", "ort", "int8")):
+        for engine, kind, prec in (("torch eager", "torch", "fp32"), ("ORT fp32", "ort", "fp32"),
+                                   ("ORT int8", "ort", "int8")):
             print(f"timing {trunk} {engine} ...", flush=True)
             res = spawn(kind, str(bundles[(trunk, prec)]), batches, seconds)
             for n in batches:
@@ -272,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"engine {trunk} batch {n}: pre {t['pre_ms'] / int(n):.2f} ms/pair, run {t['run_ms'] / int(n):.1f}, "
                   f"post {t['post_ms'] / int(n):.2f}, predict {t['predict_ms'] / int(n):.1f} ms/pair")
     for o in record["ort_options"]:
-        print(f"ORT {o['options'] or 'default'}: batch 1 {o['b1_p50_ms']:.1f} ms, batch 8 {o['b8_ms_per_pair']:.1f} ms/pair")
+        print(f"ORT {o['options'] or 'default'}: batch 1 {o['b1_p50_ms']:.1f} ms, "
+              f"batch 8 {o['b8_ms_per_pair']:.1f} ms/pair")
     if "accuracy" in record:
         acc = record["accuracy"]
         for name in acc_bundles:

@@ -61,7 +61,8 @@ def heatmap_mass(checkpoint: Path, crops: PresenceCrops) -> np.ndarray:
     out = []
     with torch.no_grad():
         for s in range(0, len(x), 32):
-            out.append(model(torch.from_numpy(x[s:s + 32].astype(np.float32))).heatmaps.flatten(2).sum(-1).mean(-1).numpy())
+            out.append(model(torch.from_numpy(x[s:s + 32].astype(np.float32)))
+                       .heatmaps.flatten(2).sum(-1).mean(-1).numpy())
     return np.concatenate(out).astype(np.float64)
 
 

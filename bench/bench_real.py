@@ -93,7 +93,7 @@ def parse_pair(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"a pair is A-B with camera indices 0-3, got {text!r}") from None
     if (a, b) not in PAIRS:
-        raise argparse.ArgumentTypeError(f"pair {text!r} is not one of {['%d-%d' % p for p in PAIRS]}")
+        raise argparse.ArgumentTypeError(f"pair {text!r} is not one of {[f'{p[0]:d}-{p[1]:d}' for p in PAIRS]}")
     return a, b
 
 
@@ -266,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd")
     ad = sub.add_parser("adapt", help="S2DHand on the real unlabeled pairs, resumable")
     ad.add_argument("--pairs", nargs="+", type=parse_pair, default=list(PAIRS))
-    ad.add_argument("--model", default="cross", help="real (the shipped model, what a job adapts), cross, indomain or a distillation under runs/real "
-                    "(distill_*)")
+    ad.add_argument("--model", default="cross",
+                    help="real (the shipped model, what a job adapts), cross, indomain or a distillation under "
+                         "runs/real (distill_*)")
     ad.add_argument("--epochs", type=int, default=3)
     ad.add_argument("--batch-size", type=int, default=16)
     ad.add_argument("--loss-readout", type=float, nargs="+", default=[0.0],

@@ -8,10 +8,11 @@ PATH defaults to data/multiview_real/mediapipe_4cams.npz under $S2DHAND_SHARED, 
 of the six camera pairs, the geodesic error in degrees against the calibrated rotation of:
 3D chordal mean (the paper's initialisation), 3D robust mean, 3D one-shot Kabsch, 2D
 epipolar (MAGSAC++ essential matrix; classic RANSAC beside it in the JSON), combined (robust
-Sampson refinement with a weak 3D prior), and combined with the capture delay fitted too (the frame numbers as times); beside
-them the report's predicted error of the combined + delay estimate (covered: true error <=
-predicted), its acceptable() at the default threshold, and the six pairs made cycle
-consistent by joint rotation averaging over the four cameras (handpose.rotation.averaging).
+Sampson refinement with a weak 3D prior), and combined with the capture delay fitted too (the
+frame numbers as times); beside them the report's predicted error of the combined + delay
+estimate (covered: true error <= predicted), its acceptable() at the default threshold, and
+the six pairs made cycle consistent by joint rotation averaging over the four cameras
+(handpose.rotation.averaging).
 Nothing here is fitted on these pairs: the predicted error's constants come from the
 synthetic sweep (python -m bench.bench_rotation_sweep --calibrate).
 Prints a table and writes bench/results/rotation_real.json.
@@ -143,8 +144,9 @@ def main() -> None:
                      **{k: float(np.nanmedian([r[k] for r in rows]))
                         for k in ("inlier_ratio", "sampson_px", "angle_2d_3d", "calib_angle", "predicted",
                                   "averaged", "avg_pred")},
+                     # a median of signed delays means nothing
                      "offset": float("nan"), "covered": f"{sum(r['covered'] for r in rows)}/{len(rows)}",
-                     "accepted": f"{sum(r['accepted'] for r in rows)}/{len(rows)}"}]  # a median of signed delays means nothing
+                     "accepted": f"{sum(r['accepted'] for r in rows)}/{len(rows)}"}]
     print("rotation error vs calibration, degrees (x2 = R @ x1):")
     print_table(table, [("pair", "pair", ""), ("frames", "frames", "d"), ("calib_angle", "pair angle", ".1f"),
                         ("3d_chordal", "3D chordal", ".2f"), ("3d_robust", "3D robust", ".2f"),

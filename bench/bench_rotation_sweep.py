@@ -154,7 +154,8 @@ def _calibrate(rows: list[dict], target: float = 0.90) -> dict:
     _, _, b, kappa, fl, nfl = best
     fit = {"BIAS_PX": b, "KAPPA": kappa, "FLOOR_DEG": fl, "NARROW_FLOOR_DEG": float(nfl)}
     def predict(sel: list[dict]) -> np.ndarray:
-        qs = _quantiles(np.array([r["cov_statistical"] for r in sel]) + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))
+        qs = _quantiles(np.array([r["cov_statistical"] for r in sel])
+                        + b ** 2 * np.array([r["cov_bias_per_px2"] for r in sel]))
         floors = np.array([uncertainty.floor_deg(r.get("est_angle_deg", r["angle_deg"]), fl, nfl) for r in sel])
         return np.hypot(kappa * qs, floors) + np.array([r["ambiguity_deg"] for r in sel])
 

@@ -119,7 +119,8 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
                 "S2DHAND_LOG_LEVEL": "info"})  # info: uvicorn's start-up line carries the URL
     log = data_dir.parent / "server.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
+                                stderr=subprocess.STDOUT)
     for _ in range(1200):
         m = re.search(r"Uvicorn running on (http://\S+:\d+)", log.read_text(errors="replace"))
         if m:
@@ -167,13 +168,15 @@ def main() -> None:
             for c in args.concurrency:
                 s0, n0 = batch_stats(url)
                 cpu0, t0 = cpu_seconds(proc.pid), time.perf_counter()
-                out = subprocess.run([sys.executable, "-m", "bench.bench_service", "--load", url, "--concurrency", str(c),
-                                      "--seconds", str(args.seconds), "--warmup", str(args.warmup)],
+                out = subprocess.run([sys.executable, "-m", "bench.bench_service", "--load", url,
+                                      "--concurrency", str(c), "--seconds", str(args.seconds),
+                                      "--warmup", str(args.warmup)],
                                      cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
                                      capture_output=True, text=True, check=True)
                 row = json.loads(out.stdout.strip().splitlines()[-1])
                 s1, n1 = batch_stats(url)
-                row["server_cpu_share"] = (cpu_seconds(proc.pid) - cpu0) / (time.perf_counter() - t0) / (os.cpu_count() or 1)
+                row["server_cpu_share"] = ((cpu_seconds(proc.pid) - cpu0) / (time.perf_counter() - t0)
+                                           / (os.cpu_count() or 1))
                 row["mean_batch"] = (s1 - s0) / max(n1 - n0, 1)
                 row["p50_vs_engine_pair"] = row["p50_ms"] / engine["pair_ms_batch1"]
                 row["pairs_per_s_vs_engine_b16"] = row["pairs_per_s"] / engine["pairs_per_s_batch16"]
@@ -188,11 +191,14 @@ def main() -> None:
                        ("p50_vs_engine_pair", "p50/engine", ".2f"), ("pairs_per_s_vs_engine_b16", "thru/eng16", ".2f"),
                        ("loadgen_cpu_share", "loadgen CPU", ".2f"), ("server_cpu_share", "server CPU", ".2f"),
                        ("errors", "errors", "d")])
-    goals = {"p50_c1_le_1.15x_engine_pair": rows[0]["p50_vs_engine_pair"] <= 1.15 if rows[0]["concurrency"] == 1 else None,
-             "pairs_per_s_c16_ge_0.9x_engine_b16": next((r["pairs_per_s_vs_engine_b16"] >= 0.9 for r in rows if r["concurrency"] == 16), None)}
+    goals = {"p50_c1_le_1.15x_engine_pair": (rows[0]["p50_vs_engine_pair"] <= 1.15
+                                             if rows[0]["concurrency"] == 1 else None),
+             "pairs_per_s_c16_ge_0.9x_engine_b16": next((r["pairs_per_s_vs_engine_b16"] >= 0.9 for r in rows
+                                                         if r["concurrency"] == 16), None)}
     print(f"engine: {engine}\ngoals: {goals}\nmachine: {info}")
     write_json("service.json", {"machine": info, "bundle": bundle, "engine": engine, "http": rows, "goals": goals,
-                                "load": "STB pair's 128x128 hand crops as PNG, multipart, hand=left, keep-alive clients",
+                                "load": "STB pair's 128x128 hand crops as PNG, multipart, hand=left, "
+                                        "keep-alive clients",
                                 "seconds": args.seconds, "command": "python -m bench.bench_service"})
 
 

@@ -183,7 +183,8 @@ class Manifest:
                 HandPresence.from_manifest(presence)
             except ValueError as exc:
                 raise fail(str(exc)) from None
-        known = set(_REQUIRED) | {"intrinsics", "model", "checkpoint"} | ({"hand_presence"} if presence is not None else set())
+        known = (set(_REQUIRED) | {"intrinsics", "model", "checkpoint"}
+                 | ({"hand_presence"} if presence is not None else set()))
         return cls(schema_version=int(d["schema_version"]), bundle_id=d["bundle_id"], created=str(d["created"]),
                    layout=str(d["layout"]), rotation=r, rotation_quaternion=tuple(float(v) for v in q),
                    reference_bone_mm=float(bone), intrinsics=d.get("intrinsics"), input=d["input"],

@@ -47,7 +47,8 @@ def adaptation_pairs(usable: int, settings: dict[str, Any], holdout_every: int =
     return min(n, limit) if limit else n
 
 
-def batch_refusal(settings: dict[str, Any], adapting: int, usable: int, holdout_every: int = HOLDOUT_EVERY) -> str | None:
+def batch_refusal(settings: dict[str, Any], adapting: int, usable: int,
+                  holdout_every: int = HOLDOUT_EVERY) -> str | None:
     """Why a job's own `batch_size` cannot run on the pairs it adapts on (more than one batch
     is needed for a step), naming the settings key; None when it can or the job sets none (the
     worker then fits the batch to the pairs)."""

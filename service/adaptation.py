@@ -125,7 +125,8 @@ class Adaptations:
         cfg = self.settings
         layout = layout or self.layout().get("name")
         if not isinstance(layout, str) or not NAME.match(layout):
-            raise IntakeError("invalid_layout", "layout: the new layout's name (letters, digits, '.', '_', '-')", "layout")
+            raise IntakeError("invalid_layout", "layout: the new layout's name (letters, digits, '.', '_', '-')",
+                              "layout")
         settings = validate_settings(settings)
         busy = [j for j in self.store.list(limit=1000, layout=layout) if j.live]
         if busy:  # checked again, atomically, by the store

@@ -180,7 +180,8 @@ class MicroBatcher(Generic[T, R]):
                 outcomes = []
                 for value in values:
                     try:
-                        outcomes.append((True, (await loop.run_in_executor(self._executor, batch[0].predict, [value]))[0]))
+                        outcomes.append((True, (await loop.run_in_executor(self._executor, batch[0].predict,
+                                                                           [value]))[0]))
                     except Exception as single:  # noqa: BLE001
                         outcomes.append((False, single))
         done = time.perf_counter()

@@ -27,9 +27,11 @@ class JobSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="S2DHAND_", frozen=True, extra="ignore")
 
     runner: str = Field("local", description="local (worker subprocess), queue (separate workers) or ray")
-    ray_address: str | None = Field(None, description="Ray dashboard address for runner=ray, e.g. http://127.0.0.1:8265")
+    ray_address: str | None = Field(None,
+                                    description="Ray dashboard address for runner=ray, e.g. http://127.0.0.1:8265")
     cancel_deadline_s: float = Field(10.0, gt=0, description="SIGTERM, then SIGKILL after this many seconds")
-    resume_interrupted: bool = Field(True, description="on start, re-queue jobs a dead worker left interrupted (else fail them)")
+    resume_interrupted: bool = Field(True, description="on start, re-queue jobs a dead worker left interrupted "
+                                                       "(else fail them)")
     min_pairs: int = Field(16, ge=2, description="fewest usable pairs a job accepts")
     max_pairs_bytes: int = Field(512 * MiB, ge=1, description="largest pairs archive, packed and unpacked")
     max_pairs_members: int = Field(20000, ge=2, description="most entries in a pairs archive")
@@ -53,12 +55,14 @@ class AlarmConfig(BaseSettings):
     min_confidence: float = Field(0.05, ge=0, description="mean joint confidence (both views) for a request to count")
     threshold_deg: float = Field(8.0, gt=0, description="3D route: least shift of the windows' mean rotation, degrees")
     epipolar_ratio: float = Field(1.6, gt=0,
-                                  description="2D route: the recent median error must exceed ratio x reference + margin")
+                                  description="2D route: the recent median error must exceed "
+                                              "ratio x reference + margin")
     epipolar_margin_px: float = Field(2.0, ge=0, description="2D route: the margin of that test, px")
     confirm: int = Field(5, ge=1,
                          description="consecutive confident requests over a threshold before the alarm is raised")
     noise_z: float = Field(4.5, ge=0, description="3D route: the threshold in standard errors of the window mean")
-    stride_3d: int = Field(4, ge=1, description="the robust window mean (~10 ms) is recomputed every this many requests")
+    stride_3d: int = Field(4, ge=1,
+                           description="the robust window mean (~10 ms) is recomputed every this many requests")
     min_joint_confidence: float = Field(0.0, ge=0,
                                         description="2D route: joints used need this confidence in both views")
 
@@ -70,15 +74,18 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="address uvicorn binds")
     port: int = Field(8000, ge=0, le=65535, description="port uvicorn binds (0: any free one)")
-    data_dir: Path = Field(Path("data/service"), description="bundle store and pointer files; a fresh one starts with the shipped bundle")
+    data_dir: Path = Field(Path("data/service"),
+                           description="bundle store and pointer files; a fresh one starts with the shipped bundle")
     shipped_bundles_dir: Path = Field(SHIPPED_BUNDLES_DIR, description="where a fresh data dir's bundles come from")
-    admin_token: SecretStr | None = Field(None, description="bearer token of every change route and of the jobs' routes; unset: those routes answer 403 admin_disabled")
+    admin_token: SecretStr | None = Field(None, description="bearer token of every change route and of the jobs' "
+                                                            "routes; unset: those routes answer 403 admin_disabled")
     log_level: str = "info"
 
     # Micro-batching (service/batching.py).
     max_batch: int = Field(16, ge=1, description="most pairs in one engine call")
     max_wait_ms: float = Field(4.0, ge=0.0, description="longest a pair waits for others to join its batch")
-    adaptive_batching: bool = Field(True, description="wait only while other requests are being decoded (a lone request is never delayed)")
+    adaptive_batching: bool = Field(True, description="wait only while other requests are being decoded "
+                                                      "(a lone request is never delayed)")
     max_queue: int = Field(64, ge=1, description="pairs waiting beyond this are refused with 503 and Retry-After")
     retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503 answer")
 

@@ -299,7 +299,8 @@ class Engine:
         values = self._session.run(self._outputs, {"view1": v1, "view2": v2, "mirrored": m})
         return dict(zip(self._outputs, values))
 
-    def preprocess(self, pair: PairInput) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def preprocess(self, pair: PairInput) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                   np.ndarray, np.ndarray]:
         """One pair -> (x1, x2 (3, 128, 128) float32, box1, box2 (4,), affine1, affine2 (2, 3))."""
         out = []
         for k, (image, box) in enumerate(((pair.image1, pair.box1), (pair.image2, pair.box2)), start=1):

@@ -26,12 +26,14 @@ def parse_layout(body: dict) -> dict:
     intr = body.get("intrinsics")
     if intr is not None:
         if not isinstance(intr, dict):
-            raise IntakeError("invalid_intrinsics", "intrinsics: an object {K1, K2, image_size1, image_size2}", "intrinsics")
+            raise IntakeError("invalid_intrinsics", "intrinsics: an object {K1, K2, image_size1, image_size2}",
+                              "intrinsics")
         out = {}
         for k in ("K1", "K2"):
             rows = intr.get(k)
             # JSON numbers only: numpy would take true or "1" as 1.0, which the schema refuses.
-            if not (isinstance(rows, list) and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in rows)):
+            if not (isinstance(rows, list)
+                    and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in rows)):
                 raise IntakeError("invalid_intrinsics", f"intrinsics.{k}: a 3x3 list of numbers", f"intrinsics.{k}")
             m = np.asarray(rows, dtype=np.float64) if len({len(r) for r in rows}) == 1 else np.zeros((0,))
             # A pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], its numbers in a camera's

@@ -46,7 +46,8 @@ def parse_box(value: str | list | None, field: str) -> np.ndarray | None:
         try:
             items = json.loads(text) if text.startswith("[") else [float(v) for v in text.split(",")]
         except ValueError as exc:
-            raise ServiceError(422, "box_invalid", f"{field}: expected 'x0,y0,x1,y1' px, got {text[:40]!r}", field) from exc
+            raise ServiceError(422, "box_invalid", f"{field}: expected 'x0,y0,x1,y1' px, got {text[:40]!r}",
+                               field) from exc
     else:
         items = value
     try:
@@ -84,11 +85,13 @@ class PoseService:
         self.registry, self.batcher, self.streams = registry, batcher, streams
         self.retry_after_s = retry_after_s
         self.max_image_bytes, self.max_image_pixels = max_image_bytes, max_image_pixels
-        self.observers: list = []  # callables (PairInput, PairOutput) told of every answered pair with a hand in both views; must not block
+        # callables (PairInput, PairOutput) told of every answered pair with a hand in both views; must not block
+        self.observers: list = []
 
     def _decode(self, data: bytes, field: str) -> np.ndarray:
         if len(data) > self.max_image_bytes:
-            raise ServiceError(413, "image_too_large", f"{field}: {len(data)} bytes, over the {self.max_image_bytes} limit", field)
+            raise ServiceError(413, "image_too_large",
+                               f"{field}: {len(data)} bytes, over the {self.max_image_bytes} limit", field)
         image = decode_image(data, max_pixels=self.max_image_pixels, field=field)
         check_image_side(image.shape[0], image.shape[1], field)
         return image
@@ -118,7 +121,8 @@ class PoseService:
         t0 = time.perf_counter()
         engine = self.registry.engine  # this request's engine, whatever is activated meanwhile
         if engine is None:
-            raise ServiceError(503, "no_active_bundle", "no bundle is active; upload and activate one (POST /v1/bundles)")
+            raise ServiceError(503, "no_active_bundle",
+                               "no bundle is active; upload and activate one (POST /v1/bundles)")
         with self.batcher.arriving(len(requests)):  # a batch forming now waits for these
             prepared = [await run_in_threadpool(self._prepare, r) for r in requests]
         decode_ms = (time.perf_counter() - t0) * 1000.0 / len(requests)

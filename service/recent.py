@@ -36,7 +36,8 @@ class RecentPairs:
             self._seq += 1
             name = f"{self._seq:09d}"
             for v, crop in (("view1", crop1), ("view2", crop2)):
-                cv2.imwrite(str(self.folder / v / f"{name}.png"), cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2BGR))
+                cv2.imwrite(str(self.folder / v / f"{name}.png"),
+                            cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2BGR))
             self._crops[name] = {"view1": np.asarray(affine1).tolist(), "view2": np.asarray(affine2).tolist()}
             self._trim()
             write_json_atomic(self.folder / "crops.json", self._crops)

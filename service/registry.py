@@ -298,9 +298,11 @@ class Registry:
     def _load_active(self, bundle_id: str, previous: str | None) -> None:
         entry = self.entry(bundle_id)
         if entry.manifest.bundle_id != bundle_id:
-            raise RegistryError("bundle_invalid", f"bundle folder {bundle_id!r} holds a manifest of {entry.manifest.bundle_id!r}")
+            raise RegistryError("bundle_invalid",
+                                f"bundle folder {bundle_id!r} holds a manifest of {entry.manifest.bundle_id!r}")
         if manifest_sha256(entry.path) != entry.manifest_sha256:
-            raise RegistryError("bundle_invalid", f"bundle {bundle_id!r}: {MANIFEST} changed since it was stored; refused")
+            raise RegistryError("bundle_invalid",
+                                f"bundle {bundle_id!r}: {MANIFEST} changed since it was stored; refused")
         engine = Engine.load(entry.path, self.engine_options)
         engine.warmup()
         if self.warmup_batch > 1:  # ORT sizes its buffers on first use of a batch shape

@@ -218,7 +218,8 @@ class RayRunner:
         cmd = " ".join(shlex.quote(c) for c in worker_command(self.store.path, job.id, self.python))
         # Nodes share the code and the data folder: run from the checkout, its adapter on the path.
         entry = f"cd {shlex.quote(str(self.repo_root))} && PYTHONPATH={shlex.quote(str(self.repo_root))} {cmd}"
-        sid = self._client.submit_job(entrypoint=entry, submission_id=f"s2dhand-{job.id}-{job.attempts + 1}-{int(time.time())}",
+        sid = self._client.submit_job(entrypoint=entry,
+                                      submission_id=f"s2dhand-{job.id}-{job.attempts + 1}-{int(time.time())}",
                                       metadata={"job": job.id, "layout": job.layout})
         with self._lock:
             self._watched[job.id] = sid

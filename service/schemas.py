@@ -67,7 +67,9 @@ class PoseResponse(BaseModel):
     hand_found: bool = Field(description="both views show a hand; when false, fused and disagreement_deg are still "
                                          "computed but describe no hand")
     fused: FusedPose
-    disagreement_deg: float | None = Field(description="rotation between the two views' joints after the bundle's R, degrees (null when undefined: degenerate joints; computed even when a view has no hand: see hand_found)")
+    disagreement_deg: float | None = Field(description="rotation between the two views' joints after the bundle's R, "
+                                                       "degrees (null when undefined: degenerate joints; computed even "
+                                                       "when a view has no hand: see hand_found)")
     stream: str | None = None
     timings: Timings
 
@@ -79,14 +81,17 @@ class PosePairJSON(BaseModel):
 
     view1: str = Field(min_length=1, description="base64 PNG or JPEG", json_schema_extra=IMAGE_BASE64)
     view2: str = Field(min_length=1, description="base64 PNG or JPEG", json_schema_extra=IMAGE_BASE64)
-    box1: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 1 (x1 > x0, y1 > y0, overlapping the image); none: the whole image")
+    box1: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 1 (x1 > x0, y1 > y0, overlapping "
+                                                   "the image); none: the whole image")
     box2: BoxList | None = Field(None, description="[x0, y0, x1, y1] px in view 2")
     hand: Hand = "right"
-    hand_scale_mm: float | None = Field(None, **HAND_SCALE_MM, description="wrist -> middle MCP in mm; none: the bundle's reference")
+    hand_scale_mm: float | None = Field(None, **HAND_SCALE_MM,
+                                        description="wrist -> middle MCP in mm; none: the bundle's reference")
 
 
 class PoseJSONRequest(PosePairJSON):
-    stream: str | None = Field(None, min_length=1, max_length=128, description="stream id: boxes from this stream's last answer")
+    stream: str | None = Field(None, min_length=1, max_length=128,
+                               description="stream id: boxes from this stream's last answer")
 
 
 class PoseBatchRequest(BaseModel):
@@ -175,7 +180,8 @@ ADAPTATION_BODY = {"required": True, "content": {
             "pairs": {"type": "string", "format": "binary",
                       "description": "a .tar or .zip of view1/ and view2/ images with matching names"},
             "settings": JOB_SETTINGS,
-            "activate": {"type": "boolean", "default": True, "description": "activate the bundle if it passes the check"}}},
+            "activate": {"type": "boolean", "default": True,
+                         "description": "activate the bundle if it passes the check"}}},
         "encoding": {"pairs": {"contentType": PAIRS_ARCHIVE_TYPES}, "settings": {"contentType": "application/json"}}},
     "application/json": {"schema": {"oneOf": [
         {"type": "object", "required": ["layout", "source"], "properties": {

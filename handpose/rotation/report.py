@@ -36,7 +36,8 @@ class RotationReport:
     (see `acceptable`): inlier_ratio, median_sampson_px (of the combined fit when it ran,
     else of RANSAC); angle_2d_3d_deg, angle_combined_3d_deg
     (a gross disagreement flags a failure; the 3D estimate itself is biased on real cameras,
-    docs/results/README.md "Relative rotation on real cameras"); spread_3d_deg (frame-to-frame disagreement of the 3D route);
+    docs/results/README.md "Relative rotation on real cameras"); spread_3d_deg (frame-to-frame
+    disagreement of the 3D route);
     parallax_px (near 0: zero baseline), homography_px (near 0: near-planar points).
     translation_dir: unit t of x2 = R @ x1 + t (combined route). time_offset: fitted capture
     delay of view 2 in frame-time units (only with frame_times).

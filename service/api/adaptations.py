@@ -53,7 +53,8 @@ async def create_job(request: Request, svc: Adaptations = Depends(adaptations)) 
                                       _bool(body.get("activate", True), "activate"))
         return JSONResponse(job.to_dict(), status_code=202)
     if media != "multipart/form-data":
-        raise ServiceError(415, "unsupported_media_type", f"expected multipart/form-data or application/json, got {media or 'none'!r}")
+        raise ServiceError(415, "unsupported_media_type",
+                           f"expected multipart/form-data or application/json, got {media or 'none'!r}")
     form = await request.form(max_files=1, max_fields=16)
     try:
         upload = form.get("pairs")

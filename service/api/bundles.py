@@ -27,8 +27,9 @@ ARCHIVE_TYPES = {"application/gzip", "application/x-gzip", "application/x-tar+gz
 def _info(reg: Registry, bundle_id: str) -> BundleInfo:
     entry, pointer = reg.entry(bundle_id), reg.pointer()
     m = entry.manifest
-    return BundleInfo(bundle_id=entry.bundle_id, active=bundle_id == pointer.active, previous=bundle_id == pointer.previous,
-                      added=entry.added, manifest_sha256=entry.manifest_sha256, created=m.created, layout=m.layout,
+    return BundleInfo(bundle_id=entry.bundle_id, active=bundle_id == pointer.active,
+                      previous=bundle_id == pointer.previous, added=entry.added,
+                      manifest_sha256=entry.manifest_sha256, created=m.created, layout=m.layout,
                       trunk=m.trunk, precision=m.precision, reference_bone_mm=float(m.reference_bone_mm),
                       rotation=[[float(v) for v in row] for row in m.rotation], provenance=dict(m.provenance),
                       parity=dict(m.parity), check=reg.check(bundle_id))
@@ -40,15 +41,18 @@ def list_bundles(reg: Registry = Depends(registry)) -> BundleList:
     return BundleList(active=pointer.active, previous=pointer.previous, bundles=[_info(reg, i) for i in reg.ids()])
 
 
-@router.post("", response_model=BundleInfo, status_code=201, responses=CHANGE_ERRORS, dependencies=[Depends(require_admin)],
+@router.post("", response_model=BundleInfo, status_code=201, responses=CHANGE_ERRORS,
+             dependencies=[Depends(require_admin)],
              summary="upload a bundle (.tar.gz of its folder, the request body); verified before it is stored",
-             description="The body is the archive itself, sent as application/gzip (application/octet-stream is taken too).",
+             description="The body is the archive itself, sent as application/gzip "
+                         "(application/octet-stream is taken too).",
              openapi_extra={"requestBody": BUNDLE_ARCHIVE_BODY})
 async def upload_bundle(request: Request, activate: bool = Query(False, description="activate it once stored"),
                         reg: Registry = Depends(registry), cfg: Settings = Depends(settings)) -> BundleInfo:
     media = media_type(request.headers.get("content-type"))
     if media not in ARCHIVE_TYPES:
-        raise ServiceError(415, "unsupported_media_type", f"expected the archive as an application/gzip body, got {media or 'none'!r}")
+        raise ServiceError(415, "unsupported_media_type",
+                           f"expected the archive as an application/gzip body, got {media or 'none'!r}")
     fd, name = tempfile.mkstemp(dir=reg.tmp_dir, prefix="upload.", suffix=".tar.gz")
     path = Path(name)
     try:
@@ -58,7 +62,8 @@ async def upload_bundle(request: Request, activate: bool = Query(False, descript
             async for chunk in request.stream():
                 size += len(chunk)
                 if size > cfg.max_bundle_bytes:
-                    raise ServiceError(413, "payload_too_large", f"bundle archive over the {cfg.max_bundle_bytes} byte limit")
+                    raise ServiceError(413, "payload_too_large",
+                                       f"bundle archive over the {cfg.max_bundle_bytes} byte limit")
                 out.write(chunk)
         if size == 0:
             raise ServiceError(400, "archive_invalid", "empty body: send the bundle's .tar.gz as the request body")

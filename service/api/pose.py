@@ -28,11 +28,13 @@ IMAGE_TYPES = {"image/png", "image/jpeg", "image/jpg", "application/octet-stream
 # anyOf [string, null], and a generator sends the text 'null'). A box's order and its overlap
 # with the image are beyond JSON Schema (format "box": tests/support/schemathesis_hooks.py draws them).
 BOX_FIELD = WithJsonSchema({"type": "string", "format": "box",
-                            "description": "hand box: 'x0,y0,x1,y1' px (or a JSON list), x1 > x0, y1 > y0, overlapping the image; empty: none"})
+                            "description": "hand box: 'x0,y0,x1,y1' px (or a JSON list), x1 > x0, y1 > y0, "
+                                           "overlapping the image; empty: none"})
 SCALE_FIELD = WithJsonSchema({"type": "number", "minimum": HAND_SCALE_MM["ge"], "maximum": HAND_SCALE_MM["le"],
                               "description": "wrist -> middle MCP in mm; none: the bundle's reference"})
 STREAM_FIELD = WithJsonSchema({"type": "string", "minLength": 1, "maxLength": 128,
-                               "description": "stream id: a request without boxes takes them from this stream's last answer"})
+                               "description": "stream id: a request without boxes takes them from this stream's "
+                                              "last answer"})
 # The parts' media types, so a generator knows to send an image (the route also takes
 # application/octet-stream, as the Python client sends).
 IMAGE_PARTS = {"requestBody": {"content": {"multipart/form-data": {"encoding": {
@@ -42,7 +44,8 @@ IMAGE_PARTS = {"requestBody": {"content": {"multipart/form-data": {"encoding": {
 async def _read_upload(upload: UploadFile, field: str, limit: int) -> bytes:
     content_type = media_type(upload.content_type)
     if content_type not in IMAGE_TYPES:
-        raise ServiceError(415, "unsupported_media_type", f"{field}: expected a PNG or JPEG file, got {content_type!r}", field)
+        raise ServiceError(415, "unsupported_media_type", f"{field}: expected a PNG or JPEG file, got {content_type!r}",
+                           field)
     if upload.size is not None and upload.size > limit:
         raise ServiceError(413, "image_too_large", f"{field}: {upload.size} bytes, over the {limit} limit", field)
     return await upload.read(limit + 1)
@@ -53,7 +56,10 @@ async def _read_upload(upload: UploadFile, field: str, limit: int) -> bytes:
 async def pose(
     view1: Annotated[UploadFile, File(description="view 1's image, PNG or JPEG")],
     view2: Annotated[UploadFile, File(description="view 2's image, PNG or JPEG")],
-    box1: Annotated[str | None, Form(description="hand box in view 1: 'x0,y0,x1,y1' px or a JSON list; none: the whole image (or the stream's)"), BOX_FIELD] = None,
+    box1: Annotated[str | None,
+                    Form(description="hand box in view 1: 'x0,y0,x1,y1' px or a JSON list; none: the whole image "
+                                     "(or the stream's)"),
+                    BOX_FIELD] = None,
     box2: Annotated[str | None, Form(description="hand box in view 2"), BOX_FIELD] = None,
     hand: Annotated[Hand, Form()] = "right",
     hand_scale_mm: Annotated[float | None, Form(**HAND_SCALE_MM), SCALE_FIELD] = None,
@@ -84,7 +90,8 @@ async def pose_json(body: PoseJSONRequest, svc: PoseService = Depends(pose_servi
 async def pose_batch(body: PoseBatchRequest, svc: PoseService = Depends(pose_service),
                      cfg: Settings = Depends(settings)) -> PoseBatchResponse:
     if len(body.pairs) > cfg.max_batch_pairs:
-        raise ServiceError(413, "too_many_pairs", f"pairs: {len(body.pairs)}, over the {cfg.max_batch_pairs} limit", "pairs")
+        raise ServiceError(413, "too_many_pairs", f"pairs: {len(body.pairs)}, over the {cfg.max_batch_pairs} limit",
+                           "pairs")
     reqs = []
     for i, pair in enumerate(body.pairs):
         p = f"pairs.{i}."
