@@ -121,7 +121,8 @@ def jpeg_round_trip(x: torch.Tensor, which: torch.Tensor, quality: torch.Tensor)
     out = x.clone()
     for i in torch.nonzero(which).flatten().tolist():
         img = (x[i].detach().permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality[i])])
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(quality[i])])
         if ok:
             back = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
             out[i] = torch.from_numpy(back).permute(2, 0, 1).to(x.dtype) / 255.0

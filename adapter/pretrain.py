@@ -12,9 +12,10 @@ The crops are decoded once into memory (20k crops = 1 GB as uint8).
 Checkpoints (`last.pt`) carry the full configuration and the optimiser, scheduler and
 progress, are written atomically every epoch (every `--save-every` steps too) and on
 SIGTERM/SIGINT, and `--resume` continues bit for bit: each step's random draws are a
-function of (seed, epoch, step) only (the loop: adapter.training). Cross-domain = `--data` the source domain; in-domain =
-`--data` a headset set's `train` split (its four cameras pooled as single views), from
-scratch or `--init` the source model (fine-tuning: the shipped in-domain model; see README).
+function of (seed, epoch, step) only (the loop: adapter.training). Cross-domain = `--data`
+the source domain; in-domain = `--data` a headset set's `train` split (its four cameras pooled
+as single views), from scratch or `--init` the source model (fine-tuning: the shipped
+in-domain model; see README).
 """
 
 from __future__ import annotations
@@ -191,7 +192,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         history, elapsed = payload["history"], payload["elapsed_s"]
         partial = payload.get("epoch_losses", [])
         # Step losses saved before the read-out term existed lack its entry (index 4): add a 0.
-        partial = [l[:4] + [0.0] + l[4:] if len(l) == (5 if probe is not None else 4) else l for l in partial]
+        partial = [row[:4] + [0.0] + row[4:] if len(row) == (5 if probe is not None else 4) else row for row in partial]
         print(f"resuming from {last}: epoch {start_epoch}, step {start_step}")
 
     def first_batch_loss(m: torch.nn.Module, precision: str) -> torch.Tensor:  # what --precision auto times
@@ -244,7 +245,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
         sched.step()
         losses = epoch_losses.setdefault(epoch, [])
         losses.append([float(t.detach()) for t in logged])
-        return {"loss": f"{np.mean([l[0] for l in losses[-50:]]):.3f}"}
+        return {"loss": f"{np.mean([row[0] for row in losses[-50:]]):.3f}"}
 
     def end_epoch(epoch: int, seconds: float) -> None:
         losses = epoch_losses.pop(epoch, [])

@@ -197,7 +197,8 @@ def markdown(result: dict) -> str:
     for p in result["pairs"]:
         a, t = p["labels_r0"], p["labels_true_r"]
         lines.append(f"| {p['headset']} | {p['pair']} | {p['r_true_angle_deg']:.1f} | {p['r0_error_deg']:.1f} | "
-                     f"{a['teacher']:.1f} | {a['abm']:.1f} | {a['abm_rgr']:.1f} | {t['abm']:.1f} | {t['abm_rgr']:.1f} |")
+                     f"{a['teacher']:.1f} | {a['abm']:.1f} | {a['abm_rgr']:.1f} | {t['abm']:.1f} | "
+                     f"{t['abm_rgr']:.1f} |")
     return "\n".join(lines) + "\n"
 
 

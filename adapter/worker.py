@@ -80,7 +80,8 @@ def run_job(store: JobStore, job: Job) -> str:
         store.transition(job.id, J.FAILED, error=f"{exc.code}: {exc}")
     except Exception as exc:  # any other error: the job fails with one line, the log keeps the trace
         store.log(job.id, "error", trace=traceback.format_exc(limit=8))
-        store.transition(job.id, J.FAILED, error=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+        store.transition(job.id, J.FAILED,
+                         error=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
     return J.FAILED
 
 

@@ -1,12 +1,12 @@
 """How much of DetNet's 3D error is the crop's ray: each crop shows the hand as seen along the
 ray through the crop's centre, not along the camera's optical axis, and the crop alone cannot
 say how far off axis that ray is. On the wide headset cameras a typical crop's ray is tens of
-degrees off axis (measured: the tilt column of docs/results/crop_ray.md). This scores the same predictions two ways: as they come (taken to be in the
-camera frame, as DetNet's labels were), and taken to be in the crop's ray frame and rotated
-back to the camera with the crop's K and box (`handpose.crop.crop_ray_rotation`), which a
-device that knows its intrinsics can do. No training; models trained with
-`pretrain --label-frame ray` are scored the same way (their "as they come" row is then the
-wrong reading, kept for symmetry).
+degrees off axis (measured: the tilt column of docs/results/crop_ray.md). This scores the same
+predictions two ways: as they come (taken to be in the camera frame, as DetNet's labels were),
+and taken to be in the crop's ray frame and rotated back to the camera with the crop's K and
+box (`handpose.crop.crop_ray_rotation`), which a device that knows its intrinsics can do. No
+training; models trained with `pretrain --label-frame ray` are scored the same way (their "as
+they come" row is then the wrong reading, kept for symmetry).
 
     .venv/bin/python -m diagnostics.crop_ray \
         --models cross=models/pretrained/detnet_light.pt in=models/pretrained/detnet_light_indomain.pt \
@@ -129,7 +129,7 @@ def real(path: Path, data: dict) -> dict:
         views[c] = {"frames": frames[keep], "tilt": _tilt(r)[keep], "gt": ref.joints[c, frames[keep]],
                     "camera": j[keep], "ray": ray_to_camera(j, r)[keep]}
     tilt = np.concatenate([v["tilt"] for v in views.values()])
-    out = {"frames": "held-out (>= %d)" % TRAIN_FRAMES[1], "crops": int(len(tilt)),
+    out = {"frames": f"held-out (>= {TRAIN_FRAMES[1]:d})", "crops": int(len(tilt)),
            "tilt_median_deg": float(np.median(tilt)), "tilt_p90_deg": float(np.percentile(tilt, 90))}
     for reading in ("camera", "ray"):
         per = [_per_crop(v[reading], v["gt"]) for v in views.values()]

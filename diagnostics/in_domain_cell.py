@@ -51,7 +51,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle-fraction", type=float,
                    help="labels = the teacher moved this fraction of the way to the ground truth (both at unit "
                         "0 -> 9 bone) in place of the pseudo-labels; 1: the ground truth, an upper bound for this size")
-    p.add_argument("--fp32", action="store_true", help="fp32 (else --precision auto: bf16 where it is native and faster)")
+    p.add_argument("--fp32", action="store_true",
+                   help="fp32 (else --precision auto: bf16 where it is native and faster)")
     p.add_argument("--weight-3d", choices=WEIGHTS_3D, default="teacher", help="AdaptConfig.weight_3d")
     for key, default in _SIZE.items():
         p.add_argument(f"--{key.replace('_', '-')}", type=int, default=default, help=f"AdaptConfig.{key}")
@@ -92,7 +93,8 @@ def config(a: argparse.Namespace, out: Path) -> AdaptConfig:
     """The cell's adaptation settings: the paper's, with the changes asked for."""
     weights = {"heatmap": {"loss_delta": 0.0, "loss_location": 0.0}, "3d": {"loss_heatmap": 0.0}}.get(a.only, {})
     return AdaptConfig(checkpoint=a.checkpoint, data=a.data, cams=tuple(a.cams), out=str(out), lr=a.lr,
-                       weight_3d=a.weight_3d, precision="fp32" if a.fp32 else "auto", freeze_bn=a.frozen_bn, bone_norm=not a.no_bone_norm,
+                       weight_3d=a.weight_3d, precision="fp32" if a.fp32 else "auto", freeze_bn=a.frozen_bn,
+                       bone_norm=not a.no_bone_norm,
                        **{k: getattr(a, k) for k in _SIZE}, **weights)
 
 

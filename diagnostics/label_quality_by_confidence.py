@@ -68,19 +68,22 @@ def main(argv: list[str] | None = None) -> int:
                          "teacher_mm": float(t[m].mean()), "label_mm": float(y[m].mean()),
                          "label_better": float((y[m] < t[m]).mean())})
         result[name] = {"teacher_mm": float(t.mean()), "label_mm": float(y.mean()),
-                        "teacher_conf2_mm": float((w * t).sum() / w.sum()), "label_conf2_mm": float((w * y).sum() / w.sum()),
+                        "teacher_conf2_mm": float((w * t).sum() / w.sum()),
+                        "label_conf2_mm": float((w * y).sum() / w.sum()),
                         "teacher_maxconf2_mm": float((w_label * t).sum() / w_label.sum()),
                         "label_maxconf2_mm": float((w_label * y).sum() / w_label.sum()),
                         "visible": {"teacher_mm": float(t[vis > 0].mean()), "label_mm": float(y[vis > 0].mean())},
                         "hidden": {"teacher_mm": float(t[vis == 0].mean()), "label_mm": float(y[vis == 0].mean())},
                         "quartiles": bins}
         print(f"{name}: plain teacher {t.mean():.1f} -> label {y.mean():.1f} mm; conf²-weighted "
-              f"{result[name]['teacher_conf2_mm']:.1f} -> {result[name]['label_conf2_mm']:.1f}; max(conf1, conf2)²-weighted "
+              f"{result[name]['teacher_conf2_mm']:.1f} -> {result[name]['label_conf2_mm']:.1f}; "
+              "max(conf1, conf2)²-weighted "
               f"{result[name]['teacher_maxconf2_mm']:.1f} -> {result[name]['label_maxconf2_mm']:.1f}; visible "
               f"{result[name]['visible']['teacher_mm']:.1f} -> {result[name]['visible']['label_mm']:.1f}; hidden "
               f"{result[name]['hidden']['teacher_mm']:.1f} -> {result[name]['hidden']['label_mm']:.1f}")
         for b in bins:
-            print(f"  conf {b['conf'][0]:.2f}-{b['conf'][1]:.2f}: visible {b['visible']:.2f}, teacher {b['teacher_mm']:.1f}"
+            print(f"  conf {b['conf'][0]:.2f}-{b['conf'][1]:.2f}: visible {b['visible']:.2f}, "
+                  f"teacher {b['teacher_mm']:.1f}"
                   f" -> label {b['label_mm']:.1f} mm, label better for {100 * b['label_better']:.0f} %")
     out = Path("docs/results/diagnostics") / f"label_quality_{Path(a.checkpoint).stem}_{Path(a.data).name}.json"
     out.write_text(json.dumps(result, indent=1) + "\n")

@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         opt.step()
         if step % 25 == 0 or step == a.steps - 1:
             err = float((out.joints.detach().float() - targets.location).norm(dim=-1).mean())
-            print(f"step {step:4d}  location loss {float(terms.location.detach()):.3f}  3D error {err:.3f} bone lengths", flush=True)
+            print(f"step {step:4d}  location loss {float(terms.location.detach()):.3f}  "
+                  f"3D error {err:.3f} bone lengths", flush=True)
     return 0
 
 

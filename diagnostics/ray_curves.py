@@ -4,7 +4,8 @@ fine-tuning samples, read from the rows crop_ray.py wrote (docs/results/crop_ray
 no model is run here).
 
     .venv/bin/python -m diagnostics.ray_curves \
-        --curve in "in:0" "in, ray-trained:6400" "in, ray-trained + 300 steps:16000" "in, ray-trained + 500 steps:22400" \
+        --curve in "in:0" "in, ray-trained:6400" "in, ray-trained + 300 steps:16000" \
+                   "in, ray-trained + 500 steps:22400" \
         --curve "in, camera targets (control)" "in:0" "in, camera-trained (control):6400" \
         --curve cross "cross:0" "cross, ray-trained:6400" "cross, ray-trained + 400 steps:19200"
 

@@ -2,7 +2,8 @@
 views are fused, measured on every data set there is, with no training.
 
     .venv/bin/python -m diagnostics.readout            # writes docs/results/readout.{json,md}
-    .venv/bin/python -m diagnostics.readout --models "previous default=runs/real/distill_fused_rehearsal/detnet_light.pt" \
+    .venv/bin/python -m diagnostics.readout \
+        --models "previous default=runs/real/distill_fused_rehearsal/detnet_light.pt" \
         "shipped real=models/pretrained/detnet_light_real.pt" "synthetic cross=models/pretrained/detnet_light.pt" \
         "synthetic in-domain=models/pretrained/detnet_light_indomain.pt"
 
@@ -168,12 +169,14 @@ def synthetic(models: dict, limit: int) -> dict:
 def markdown(report: dict) -> str:
     lines = ["# Read-out and fusion, measured without training", "",
              "Written by `python -m diagnostics.readout` (its docstring says what each column is). "
-             f"CPU {report['machine']['cpu']}, {report['machine']['cores']} cores, load {report['machine']['load_1min']} at the start, "
+             f"CPU {report['machine']['cpu']}, {report['machine']['cores']} cores, "
+             f"load {report['machine']['load_1min']} at the start, "
              f"{report['seconds']:.0f} s.", ""]
 
     def table(title: str, block: dict, r_key: str) -> None:
         lines.extend([f"## {title}", "",
-                      "| model | read-out | Mono-M | " + " | ".join(f"Dual-M {f}" for f in FUSIONS) + " | R err paper |",
+                      "| model | read-out | Mono-M | " + " | ".join(f"Dual-M {f}" for f in FUSIONS)
+                      + " | R err paper |",
                       "| --- | --- | --- | " + " | ".join("---" for _ in FUSIONS) + " | --- |"])
         for name, rows in block.items():
             for rd in READOUTS:

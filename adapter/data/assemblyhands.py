@@ -81,7 +81,7 @@ class AssemblyHandsDataset(Dataset):
         seq, cam, f = str(im["seq_name"]), im["camera"] + "_mono10bit", int(im["frame_idx"])
         try:
             K = np.asarray(self._calib[seq]["intrinsics"][cam], dtype=np.float64)
-            Rt = np.asarray(self._calib[seq]["extrinsics"]["%06d" % f][cam], dtype=np.float64)
+            Rt = np.asarray(self._calib[seq]["extrinsics"][f"{f:06d}"][cam], dtype=np.float64)
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"{self._sources[1]}: no calibration for {seq}/{cam}/frame {f}"
                             ) from exc
@@ -92,7 +92,7 @@ class AssemblyHandsDataset(Dataset):
     def world_joints(self, im: dict) -> np.ndarray:
         seq, f = str(im["seq_name"]), int(im["frame_idx"])
         try:
-            w = np.asarray(self._joints[seq]["%06d" % f]["world_coord"], dtype=np.float64)
+            w = np.asarray(self._joints[seq][f"{f:06d}"]["world_coord"], dtype=np.float64)
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"{self._sources[2]}: no joints for {seq} frame {f}") from exc
         if w.shape != (42, 3):

@@ -89,7 +89,8 @@ def distill_command(rec: dict) -> str:
         if k == "augmentation":
             for ak, av in v.items():
                 if av != default["augmentation"][ak]:
-                    parts.append(f"--aug-{ak.replace('_', '-')} " + " ".join(map(str, av if isinstance(av, list) else [av])))
+                    parts.append(f"--aug-{ak.replace('_', '-')} "
+                                 + " ".join(map(str, av if isinstance(av, list) else [av])))
         elif v != default[k]:
             if isinstance(v, bool):
                 parts.append(f"--{'' if v else 'no-'}{k.replace('_', '-')}")

@@ -274,7 +274,8 @@ def test_int8_export_is_calibrated_on_headset_crops_and_states_its_change(tmp_pa
 @pytest.mark.parametrize("args,expect", [
     (["--checkpoint", "no/such.pt", "--layout", "stb", "--rotation", "identity"], "does not exist"),
     (["--checkpoint", str(DEFAULT_CHECKPOINT), "--layout", "stb"], "without a learned R"),
-    (["--checkpoint", str(DEFAULT_CHECKPOINT), "--layout", "stb", "--rotation", "no/r.json"], "rotation file not found"),
+    (["--checkpoint", str(DEFAULT_CHECKPOINT), "--layout", "stb", "--rotation", "no/r.json"],
+     "rotation file not found"),
 ])
 def test_export_command_errors_are_one_line(tmp_path: Path, args, expect):
     import subprocess

@@ -112,7 +112,8 @@ def test_adaptation_settings_reach_the_run_from_the_command_line(tmp_path):
                         "--loss-delta", "0", "--stop-after", "1"]) == 130  # stopped, resumable
     log = json.loads((run / "log.json").read_text())
     cfg = log["config"]
-    assert (cfg["teacher_momentum"], cfg["rotation_momentum"], cfg["use_abm"], cfg["precision"]) == (0.0, 0.5, False, "fp32")
+    assert ((cfg["teacher_momentum"], cfg["rotation_momentum"], cfg["use_abm"], cfg["precision"])
+            == (0.0, 0.5, False, "fp32"))
     assert (cfg["loss_heatmap"], cfg["loss_delta"], cfg["loss_location"]) == (0.0, 0.0, 10.0)
     step = log["steps"][0]
     assert step["heatmap"] > 0 and step["loss"] == pytest.approx(10.0 * step["location"], rel=1e-6)

@@ -216,7 +216,8 @@ def test_ablation_reuses_the_identical_table2_cell(tiny_sets, tiny_model, tmp_pa
     from adapter.experiments import main as experiments_cli
 
     common = ["--pretrained", f"cross={tiny_model}", "--data", str(tiny_sets / "h1"), "--work", str(tmp_path / "work"),
-              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right", "--precision", "fp32"]
+              "--epochs", "1", "--batch-size", "8", "--limit", "8", "--pairs", "top_left-bottom_right",
+              "--precision", "fp32"]
     assert experiments_cli(["table2", "--out", str(tmp_path / "table2"), *common]) == 0
     assert experiments_cli(["table3", "--out", str(tmp_path / "table3"), *common, "--variants", "both", "none",
                             "--reuse", str(tmp_path / "table2" / "cells")]) == 0

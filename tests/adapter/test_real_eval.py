@@ -32,7 +32,8 @@ def _hand_set(frames: int = 12, seed: int = 0) -> RealSet:
     ref = [(pts0 - centre) @ r.T + centre for r in rots]  # x_c = R_c (x_0 - centre) + centre
     fr = {0: np.arange(frames), 1: np.arange(2, frames), 2: np.arange(frames)}
     return RealSet(name="hands", views=("a", "b", "c"), frames=fr,
-                   crops={c: (np.zeros((len(f), 128, 128, 3), np.uint8), np.zeros((len(f), 2, 3))) for c, f in fr.items()},
+                   crops={c: (np.zeros((len(f), 128, 128, 3), np.uint8), np.zeros((len(f), 2, 3)))
+                          for c, f in fr.items()},
                    reference={c: ref[c][fr[c]] for c in fr}, K=np.stack([K] * 3),
                    pair_rotations={(a, b): rots[b] @ rots[a].T for a, b in ((0, 1), (0, 2), (1, 2))})
 
@@ -119,7 +120,8 @@ def test_a_distillation_command_names_only_its_changed_settings():
     config = json_ready(DistillConfig())
     assert report.distill_command({"config": config}) == ".venv/bin/python -m adapter distill"
     config["epochs"] = config["epochs"] + 3
-    assert report.distill_command({"config": config}) == f".venv/bin/python -m adapter distill --epochs {config['epochs']}"
+    assert (report.distill_command({"config": config})
+            == f".venv/bin/python -m adapter distill --epochs {config['epochs']}")
 
 
 def json_ready(config) -> dict:

@@ -127,7 +127,8 @@ def out_of_tolerance(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) ->
     bad: dict[str, object] = {k: "missing" for k in want if k not in got}
     bad.update({k: "not recorded" for k in got if k not in want})
     tol = tolerances()
-    for k, d in drifts({k: v for k, v in got.items() if k in want}, {k: v for k, v in want.items() if k in got}).items():
+    for k, d in drifts({k: v for k, v in got.items() if k in want},
+                       {k: v for k, v in want.items() if k in got}).items():
         if isinstance(d, ImageDrift):
             ok = d.within(tol["image_max_levels"], tol["image_max_values"])
         else:

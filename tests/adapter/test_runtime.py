@@ -201,7 +201,7 @@ def test_the_compiled_step_gives_the_eager_loss_and_gradients():
     losses, grads = {}, {}
     for compiled in (False, True):
         model = tiny_detnet().train().to(memory_format=torch.channels_last)
-        forward = maybe_compile(lambda x, t: step_loss(model, x, t, CPU, "fp32"), compiled)
+        forward = maybe_compile(lambda x, t, model=model: step_loss(model, x, t, CPU, "fp32"), compiled)
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         run = []
         for step in range(2):  # the second step sees the updated weights and BatchNorm statistics

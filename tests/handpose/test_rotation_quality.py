@@ -14,7 +14,8 @@ from handpose.rotation.averaging import average_rotations, cycle_errors_deg
 from handpose.rotation.uncertainty import error_quantile_deg
 
 
-def _pair(seed: int, angle: float, frames: int, noise: Noise = Noise()):
+def _pair(seed: int, angle: float, frames: int, noise: Noise | None = None):
+    noise = Noise() if noise is None else noise
     rng = np.random.default_rng(seed)
     c1, c2, centre = generator_cameras(rng, angle)
     return synthetic_pair(rng, c1, c2, centre, frames, noise)

@@ -82,7 +82,8 @@ def test_bad_archives_are_refused_with_codes_and_nothing_is_kept(client, server,
     assert_error(upload(client, good, token=None), 401, "unauthorized")
     assert_error(upload(client, good, token="wrong"), 403, "forbidden")
     h = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
-    assert_error(client.post("/v1/adaptations", headers=h, json={"layout": "x", "source": "dataset", "name": "../../etc"}),
+    assert_error(client.post("/v1/adaptations", headers=h,
+                             json={"layout": "x", "source": "dataset", "name": "../../etc"}),
                  400, "path_outside_data")
     assert_error(client.post("/v1/adaptations", headers=h, json={"layout": "x", "source": "dataset", "name": "none"}),
                  404, "dataset_not_found")
@@ -166,8 +167,10 @@ def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs, 
                           shipped_bundles_dir=synthetic_bundles)
     try:
         with server.client() as c:
-            job = wait_for_job(c, job_id, lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
-            assert job["state"] == "done", (job.get("check") or {}).get("reasons", job)  # the check accepted it (tiny run: see bench_check for the figures)
+            job = wait_for_job(c, job_id,
+                               lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
+            # the check accepted it (tiny run: see bench_check for the figures)
+            assert job["state"] == "done", (job.get("check") or {}).get("reasons", job)
             assert job["attempts"] == 2 and job["progress"]["step"] == job["progress"]["total"]
             new = job["bundle"]
             assert job["check"]["accepted"] and job["check"]["new"]["epipolar_px"] is not None

@@ -55,9 +55,10 @@ def ray_head(tmp_path_factory):
             try:
                 JobSubmissionClient(address).list_jobs()
                 break
-            except Exception:
+            except Exception as err:
                 if proc.poll() is not None or time.monotonic() > end:
-                    raise RuntimeError(f"the Ray head did not come up: {(tmp / 'head.log').read_text()[-2000:]}")
+                    raise RuntimeError("the Ray head did not come up: "
+                                       f"{(tmp / 'head.log').read_text()[-2000:]}") from err
                 time.sleep(2)
         yield address
     finally:
@@ -124,7 +125,8 @@ def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_p
             assert c.put("/v1/layout", headers=h, json={"name": "headset2-top", "intrinsics": intr}).status_code == 200
             r = upload(c, archive(folder), layout="headset2-top")
             assert r.status_code == 202, r.text
-            job = wait_for_job(c, r.json()["id"], lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
+            job = wait_for_job(c, r.json()["id"],
+                               lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
             assert job["state"] == "done", job
             assert c.get("/v1/bundles").json()["active"] == job["bundle"]
             assert c.post("/v1/pose", files=files, data=form).json()["bundle_id"] == job["bundle"]

@@ -103,11 +103,13 @@ def test_wait_returns_after_the_activation_not_at_done(server, tmp_path):
         seen = []
         if wait is None:
             with Client(server.url, token=ADMIN_TOKEN) as c:
-                final = c.wait(job.id, timeout_s=60, poll_s=0.1, on_progress=lambda j: seen.append(j.activation))
+                final = c.wait(job.id, timeout_s=60, poll_s=0.1,
+                               on_progress=lambda j, seen=seen: seen.append(j.activation))
         else:
-            async def follow():
+            async def follow(job=job, seen=seen):
                 async with AsyncClient(server.url, token=ADMIN_TOKEN) as c:
-                    return await c.wait(job.id, timeout_s=60, poll_s=0.1, on_progress=lambda j: seen.append(j.activation))
+                    return await c.wait(job.id, timeout_s=60, poll_s=0.1,
+                                        on_progress=lambda j: seen.append(j.activation))
             final = asyncio.run(follow())
         assert final.state == "done" and final.activation == "activated" and final.activated, final
         assert final.settled and seen[-1] == "activated" and set(seen) <= {"pending", "activated"}, seen

@@ -47,12 +47,14 @@ def test_http_equals_engine_on_headset_crops(service_server, headset_split):
             r1, r2 = rows[cams[0]][f], rows[cams[1]][f]
             data1 = (headset_split / str(ann["image"][r1])).read_bytes()
             data2 = (headset_split / str(ann["image"][r2])).read_bytes()
-            r = c.post("/v1/pose", files={"view1": ("1.png", data1, "image/png"), "view2": ("2.png", data2, "image/png")})
+            r = c.post("/v1/pose", files={"view1": ("1.png", data1, "image/png"),
+                                          "view2": ("2.png", data2, "image/png")})
             assert r.status_code == 200, r.text
             http.append([r.json()["view1"]["joints_mm"], r.json()["view2"]["joints_mm"]])
             out = engine.predict([PairInput(decode_image(data1), decode_image(data2))])[0]
             direct.append([out.view1.joints_mm, out.view2.joints_mm])
-            truth.append([ann["joints_cam"][r1] - ann["joints_cam"][r1][0], ann["joints_cam"][r2] - ann["joints_cam"][r2][0]])
+            truth.append([ann["joints_cam"][r1] - ann["joints_cam"][r1][0],
+                          ann["joints_cam"][r2] - ann["joints_cam"][r2][0]])
     http, direct, truth = (np.asarray(x, dtype=np.float64) for x in (http, direct, truth))
     assert np.allclose(http, direct, atol=1e-3)
     m_http = mono_m(http[:, 0], http[:, 1], truth[:, 0], truth[:, 1])

@@ -56,7 +56,8 @@ def test_json_equals_multipart(client):
     files, data = stb_request()
     multipart = client.post("/v1/pose", files=files, data=data).json()
     boxes = json.loads((STB / "boxes.json").read_text())
-    body = {"view1": base64.b64encode(files["view1"][1]).decode(), "view2": base64.b64encode(files["view2"][1]).decode(),
+    body = {"view1": base64.b64encode(files["view1"][1]).decode(),
+            "view2": base64.b64encode(files["view2"][1]).decode(),
             "box1": boxes["BB_left_0.png"], "box2": boxes["BB_right_0.png"], "hand": "left"}
     r = client.post("/v1/pose/json", json=body)
     assert r.status_code == 200, r.text

@@ -20,7 +20,8 @@ pytestmark = needs_chromium
 def offline_browser():
     # The network off: loopback is direct (Chromium never proxies it), everything else goes to
     # port 9 (discard, nothing listens), and no name resolves.
-    with chromium("--proxy-server=http://127.0.0.1:9", "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1") as driver:
+    with chromium("--proxy-server=http://127.0.0.1:9",
+                  "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1") as driver:
         driver.set_script_timeout(30)
         yield driver
 

@@ -94,8 +94,8 @@ def test_batch_equals_one_by_one_and_hand_scale(engine, stb):
         np.testing.assert_allclose(one.view2.uv, b.view2.uv, atol=1e-4)
     np.testing.assert_allclose(batch[1].view1.box, full_image_box(*images[1].shape[:2]))
     gray = engine.predict([PairInput(images[0][..., 0], images[1][..., 0], boxes[0], boxes[1], left=True)])[0]
-    np.testing.assert_allclose(batch[2].view1.joints_mm, gray.view1.joints_mm * 100.0 / engine.manifest.reference_bone_mm,
-                               atol=1e-6)
+    np.testing.assert_allclose(batch[2].view1.joints_mm,
+                               gray.view1.joints_mm * 100.0 / engine.manifest.reference_bone_mm, atol=1e-6)
 
 
 def test_decode_image_and_its_errors(tmp_path: Path):
@@ -165,7 +165,8 @@ def test_engine_mono_m_equals_adapter_evaluate_on_the_same_crops(engine, torch_m
     for i in range(len(ds)):
         r = int(ds.rows[i])
         image = cv2.cvtColor(cv2.imread(str(root / str(ds.ann["image"][r])), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        rows.setdefault(str(ds.ann["camera"][r]), []).append((int(ds.ann["frame"][r]), image, str(ds.ann["side"][r]) == "left",
+        rows.setdefault(str(ds.ann["camera"][r]), []).append((int(ds.ann["frame"][r]), image,
+                                                              str(ds.ann["side"][r]) == "left",
                                                               ds.ann["joints_cam"][r]))
     cams = sorted(rows)
     mine = {}
@@ -175,7 +176,8 @@ def test_engine_mono_m_equals_adapter_evaluate_on_the_same_crops(engine, torch_m
                                for it in items])
         mine[cam] = CameraPredictions(np.array([t[0] for t in items]), np.stack([o.view1.joints_mm for o in outs]),
                                       np.stack([o.view1.confidence for o in outs]),
-                                      np.stack([t[3] for t in items]).astype(np.float64), np.ones((len(items), 21), bool))
+                                      np.stack([t[3] for t in items]).astype(np.float64),
+                                      np.ones((len(items), 21), bool))
     for a, b in (("top_left", "top_right"), ("bottom_left", "bottom_right")):
         theirs = evaluate_pair(ref[a], ref[b])["mono_m"]
         ours = evaluate_pair(mine[a], mine[b])["mono_m"]

@@ -25,7 +25,8 @@ def client(service_server):
 def _error(r, status: int, code: str) -> dict:
     assert r.status_code == status, r.text
     body = r.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message", "field"} and body["error"]["code"] == code
+    assert (set(body) == {"error"} and set(body["error"]) == {"code", "message", "field"}
+            and body["error"]["code"] == code)
     return body
 
 

@@ -30,7 +30,7 @@ def env_names() -> dict[str, tuple[str | None, str]]:
                                 if isinstance(f.annotation, type) and issubclass(f.annotation, BaseSettings)}}
     for part, cls in parts.items():
         prefix = cls.model_config["env_prefix"].upper()
-        for name, field in cls.model_fields.items():
+        for name in cls.model_fields:
             if part is None and name in parts:
                 continue
             out[prefix + name.upper()] = (part, name)

@@ -67,7 +67,8 @@ def start_server(data_dir: Path, token: str | None = ADMIN_TOKEN, ready: bool = 
     env.update({f"S2DHAND_{k.upper()}": str(v) for k, v in settings.items()})
     log = data_dir.parent / f"{data_dir.name}.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
+                                stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 120
     url = None
     while time.monotonic() < deadline and url is None:
