@@ -420,13 +420,13 @@ def test_cli_messages_and_exit_codes(server, tmp_path):
 # --------------------------------------------------------------------------- adapt --wait
 @pytest.fixture(scope="module")
 def rig_pairs(tmp_path_factory) -> Path:
-    from jobs_helpers import render_pairs
+    from tests.support.jobs import render_pairs
 
     return render_pairs(tmp_path_factory.mktemp("rig2"), frames=6)[0]
 
 
 def _adapt_cli(server, pairs: Path, layout: str) -> subprocess.Popen:
-    from jobs_helpers import TINY
+    from tests.support.jobs import TINY
 
     cmd = [sys.executable, "-m", "clients", "--url", server.url, "--token", ADMIN_TOKEN, "adapt", "--layout", layout,
            "--pairs", str(pairs), "--settings", json.dumps(TINY), "--wait", "--poll", "0.2", "--json"]
