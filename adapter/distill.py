@@ -12,10 +12,10 @@ predictions are read (nor are they used for the rotations below).
 
 Which label feeds which term of the DetNet loss (adapter.loss, the weights unchanged):
 - heatmap term (100 x): Gaussians at MediaPipe's 2D image landmarks mapped into the crop
-  (its 2D is good: about 4-7 px from the multi-view reference);
+  (its 2D is good: docs/results/real_pairs.md);
 - delta (bone directions, 1 x) and location (root-relative joints / 0->9 bone, 10 x)
   terms: the 3D label, `labels_3d`:
-  'world': MediaPipe's world landmarks of that camera alone (its 3D is poor: 53 mm Mono);
+  'world': MediaPipe's world landmarks of that camera alone (its 3D is poor: docs/results/real_pairs.md);
   'fused': S2DHand's dual-view merge without calibration: every other camera c' of
   `cams` that saw the hand in that frame has its world landmarks rotated into this camera
   by the relative R estimated from MediaPipe's own predictions (handpose.rotation.

@@ -159,7 +159,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, crops: CropSet | None = 
     bone_mm = float(np.median(bone_length(crops.joints.numpy())))
 
     torch.manual_seed(cfg.seed)
-    # channels_last: 25% faster bf16 convolutions with AMX, and faster fp32 on AVX2 (runtime.step_loss)
+    # channels_last: faster bf16 convolutions with AMX, and faster fp32 on AVX2 (runtime.step_loss)
     model = load_checkpoint(cfg.init, trunk=cfg.trunk)[0] if cfg.init else build_detnet(cfg.trunk)
     model = model.train().to(device=device, memory_format=torch.channels_last)
     probe = PooledProbe.for_model(model).to(device).train() if cfg.probe_weight else None

@@ -78,8 +78,8 @@ def step_loss(model: torch.nn.Module, x: torch.Tensor, targets: Targets, device:
               memory_format: torch.memory_format = torch.channels_last) -> LossTerms:
     """A training step's forward under the precision's autocast and its DetNet loss (in
     fp32), as pre-training and adaptation's student take it: x (B, 3, 128, 128) on `device`.
-    channels_last: faster than contiguous in fp32 on AVX2 CPUs too, and 25% faster in bf16
-    with AMX (bench.bench_train_step, bench.bench_precision)."""
+    channels_last: faster than contiguous in fp32 on AVX2 CPUs too, and in bf16 with AMX
+    (measured: bench/results/train_step.json, bench/results/precision.json)."""
     with autocast(device, precision):
         pred = model(x.contiguous(memory_format=memory_format))
     return detnet_loss(pred.heatmaps.float(), pred.delta.float(), pred.location.float(), targets, weights)

@@ -8,10 +8,9 @@ own outputs (no second model), one number per view:
 
 with c (21,) the heatmap maxima (the answer's `confidence`) and J (21, 3) the joints in bone
 units (the graph's output, before any hand scale): on background the heatmaps are flat and
-the location maps collapse towards a small average hand, so both numbers drop. Measured on
-the shipped model (bench/bench_presence.py): on the calibration crops either alone reaches
-82-85 % on both rates at once (hand crops found, background crops rejected), the two together
-96 %; on held-out real capture crops 98.9 % / 97.7 % (docs/bundles.md has the figures).
+the location maps collapse towards a small average hand, so both numbers drop. Either alone
+separates hand from background crops less well than the two together (measured on the shipped
+model by bench/bench_presence.py; the figures are in docs/bundles.md).
 `w`, `bias` (a class-balanced logistic fit, so `quality` is the log-odds of "hand") and the
 threshold are measured at export on hand and background crops (adapter/presence.py) and
 stored in the bundle's manifest (`hand_presence`, handpose/bundle.py), so each model brings

@@ -103,13 +103,13 @@ def decode_image(data: bytes, max_pixels: int = 4096 * 4096, field: str | None =
 
 @dataclass(frozen=True)
 class EngineOptions:
-    """ONNX Runtime session settings, measured with bench/bench_inference.py (light trunk, fp32,
-    2-core AMD EPYC; bench/results/inference_quiet.json, load 1.8): ORT_ENABLE_ALL beat
-    EXTENDED / BASIC (40.7 against 51.0 / 51.8 ms at batch 1) and sequential execution beat
-    parallel (123 ms: the graph is one chain of convolutions, inter-op parallelism only adds
-    hand-offs); ORT's default thread count (one per core) beat one thread (75.8 ms). With other
-    work on the cores (load 5, inference_light_rerun.json) one thread was faster (130 against
-    218 ms): set intra_op_threads to the cores the engine really has."""
+    """ONNX Runtime session settings, chosen by bench/bench_inference.py (figures in
+    bench/results/inference_quiet.json and, with other work on the cores,
+    inference_light_rerun.json; docs/bundles.md): full graph optimisation (ORT_ENABLE_ALL),
+    sequential execution (the graph is one chain of convolutions, inter-op parallelism only adds
+    hand-offs), ORT's default thread count (one per core) on quiet cores. On cores shared with
+    other work fewer threads can be faster: set intra_op_threads to the cores the engine really
+    has."""
 
     intra_op_threads: int | None = None
     inter_op_threads: int | None = None
