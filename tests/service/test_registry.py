@@ -168,15 +168,17 @@ def test_retention_keeps_the_last_n(store):
 
 @pytest.mark.slow
 def test_restart_serves_what_the_pointer_says(store):
-    server, _ = store
+    server, variants = store  # its own bundle: the test runs alone too (-m slow)
     with server.client() as c:
-        assert c.post("/v1/bundles/keep-3/activate", headers=server.admin()).status_code == 200
+        before = c.get("/v1/bundles").json()["active"]
+        assert upload(c, variant(variants, "restart-1", 1.0)).status_code == 201
+        assert c.post("/v1/bundles/restart-1/activate", headers=server.admin()).status_code == 200
     assert server.stop() in (0, -15)  # uvicorn re-raises the SIGTERM it handled
     again = start_server(server.data_dir, max_batch=4)
     try:
         with again.client() as c:
-            assert c.get("/readyz").json()["bundle_id"] == "keep-3"
-            assert c.get("/v1/bundles").json()["previous"] == shipped_bundle().name
+            assert c.get("/readyz").json()["bundle_id"] == "restart-1"
+            assert c.get("/v1/bundles").json()["previous"] == before
     finally:
         again.stop()
 
