@@ -31,17 +31,21 @@ TRAIN_FRAMES = (0, 60)  # the distillation's default block; the rest of frames 0
 
 def capture_set(capture: Capture, ref: Reference, root: str | Path) -> RealSet:
     """The capture's views as a RealSet: per camera c the frames with a detector box, an image
-    under `root` and a valid reference, their crops and affines, the reference there; the six
-    pairs with their calibrated R."""
+    under `root` and a valid reference, their crops and affines, the reference there and, as
+    its 2D labels (uv), the reference reprojected into the camera; the six pairs with their
+    calibrated R."""
     frames = {c: np.array([f for f in available_frames(capture, root, c) if ref.valid[f]])
               for c in range(len(capture.cams))}
     crops = {}
     for c, fr in frames.items():
         cut = [crop_frame(capture, root, c, int(f)) for f in fr]
         crops[c] = (np.stack([x[0] for x in cut]), np.stack([x[1] for x in cut]))
+    reference = {c: ref.joints[c, fr] for c, fr in frames.items()}
+    proj = {c: r @ capture.K[c].T for c, r in reference.items()}
     return RealSet(name="capture", views=tuple(capture.cams), frames=frames, crops=crops,
-                   reference={c: ref.joints[c, fr] for c, fr in frames.items()}, K=capture.K,
-                   pair_rotations={(a, b): capture.pair_rotation(a, b) for a, b in PAIRS})
+                   reference=reference, K=capture.K,
+                   pair_rotations={(a, b): capture.pair_rotation(a, b) for a, b in PAIRS},
+                   uv={c: p[..., :2] / p[..., 2:] for c, p in proj.items()})
 
 
 def load_capture_set() -> tuple[Capture, Reference, RealSet]:

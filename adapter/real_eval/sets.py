@@ -29,7 +29,10 @@ class RealSet:
     name: what the tables call it; views (C,) camera names; frames {c: (F_c,) int, ascending};
     crops {c: ((F_c, 128, 128, 3) uint8 RGB, (F_c, 2, 3) affines full-image px -> crop px)};
     reference {c: (F_c, 21, 3) mm in camera c's frame}; K (C, 3, 3) px; pair_rotations
-    {(a, b): (3, 3) calibrated, x_b = R @ x_a} (empty for a set of single views)."""
+    {(a, b): (3, 3) calibrated, x_b = R @ x_a} (empty for a set of single views).
+    Optional: uv {c: (F_c, 21, 2) full-image px} the set's 2D labels (NaN where a joint has
+    none), None for a set without 2D; left {c: (F_c,) bool} a left hand (the networks see it
+    mirrored and mirror their output back), None for right hands only."""
 
     name: str
     views: tuple[str, ...]
@@ -38,6 +41,8 @@ class RealSet:
     reference: dict[int, np.ndarray]
     K: np.ndarray
     pair_rotations: dict[tuple[int, int], np.ndarray]
+    uv: dict[int, np.ndarray] | None = None
+    left: dict[int, np.ndarray] | None = None
 
     @property
     def pairs(self) -> tuple[tuple[int, int], ...]:
