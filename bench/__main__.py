@@ -19,6 +19,7 @@ HERE = Path(__file__).resolve().parent
 NEEDS = {"bench_precision": "a generated source set (--data data/source)",
          "bench_rotation": "../shared/data/multiview_real (or a PATH.npz)",
          "bench_real": "../shared/data/real_pairs and multiview_real",
+         "bench_real_sets": "the real sets' data (../shared for the capture), .venv-mediapipe (scripts/mediapipe-env)",
          "bench_inference": "a generated headset set (--data data/h1)",
          "bench_check": "a generated headset set (--data data/h2_tiny: .venv/bin/python -m adapter.data synth "
                         "--domain headset --rig rigs/headset2.json --frames 60 --out data/h2_tiny)"}
