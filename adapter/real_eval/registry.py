@@ -95,4 +95,18 @@ register(Registered(
           "MediaPipe's 2D triangulated over the 4 calibrated cameras (flatters MediaPipe); crops 1.375x MediaPipe's "
           "2D boxes",
     train_frames=(0, 60)))
+
+
+def _stb() -> RealSet:
+    from adapter.real_eval.side_sets import stb_set
+
+    return stb_set()
+
+
+register(Registered(
+    "stb", load=_stb, role="report",
+    trained="no image; its 1500 B1Counting 3D poses (assets/stb) are articulations of the synthetic generator, "
+            "frame 0's among them",
+    about="the STB pair carried in assets/stb: frame 0 of B1Counting, one person, a left hand, a rectified "
+          "stereo pair (2 views, R = identity), STB's own 3D labels; crops 1.375x the labels' 2D extent"))
 # The other sets register here, one line each (module doc).

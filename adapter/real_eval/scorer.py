@@ -50,7 +50,7 @@ def pair_score(s: RealSet, a: int, b: int, pred: dict, frames: np.ndarray) -> di
     both views) and rows.pair_row's figures there (PAIR_KEYS and the rest), NaN when none."""
     scored = np.intersect1d(np.intersect1d(frames, found_frames(pred["cams"][a])), found_frames(pred["cams"][b]))
     row: dict = {"frames": int(len(frames)), "scored": int(len(scored))}
-    if len(scored) < 2:  # the paper's and the estimator's R need more than one frame
+    if not len(scored):
         return row | {k: float("nan") for k in PAIR_KEYS}
     return row | pair_frames_row(s, a, b, pred, scored) | {"frames": int(len(frames)), "scored": int(len(scored))}
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from adapter.paths import REPO_ROOT
 from adapter.real_eval.models import PREDICTIONS_DIR
+from adapter.real_eval.sets import RealSet
 
 SYNTH_TEST = REPO_ROOT / "data"  # headset test splits h1, h2 (or source/test), when generated
 
@@ -75,3 +76,33 @@ def synthetic_row(path: str | Path, root: str, split: str, limit: int,
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(row))
     return row
+
+
+def stb_set(stb: Path | None = None) -> RealSet:
+    """The real STB pair (assets/stb, frame 0, a left hand) as a RealSet: views left / right of
+    the rectified Bumblebee2 pair (R = identity, the right camera `baseline` mm along x), STB's
+    own 3D labels as the reference (mm, each camera's frame), their projections as the 2D
+    labels, crops by registry.label_crops' rule (the capture's margin around the 2D labels),
+    left flags set."""
+    import cv2
+
+    from adapter.demo import STB_IMAGES, stb_frame0
+    from adapter.paths import STB_DIR
+    from adapter.real_eval.registry import label_crops
+
+    stb = Path(stb) if stb is not None else STB_DIR
+    cam = json.loads((stb / "camera_params.json").read_text())["BB2Stereo"]
+    K = np.array([[cam["fx"], 0.0, cam["tx"]], [0.0, cam["fy"], cam["ty"]], [0.0, 0.0, 1.0]])
+    truth = stb_frame0(stb)[1]
+    reference = {0: truth[None], 1: (truth - np.array([cam["baseline"], 0.0, 0.0]))[None]}
+    crops, uv = {}, {}
+    for c, name in enumerate(STB_IMAGES):
+        image = cv2.imread(str(stb / name), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FileNotFoundError(f"cannot read {stb / name}")
+        proj = reference[c] @ K.T
+        uv[c] = proj[..., :2] / proj[..., 2:]
+        crops[c] = label_crops([cv2.cvtColor(image, cv2.COLOR_BGR2RGB)], uv[c])
+    return RealSet(name="stb", views=("left", "right"), frames={0: np.array([0]), 1: np.array([0])}, crops=crops,
+                   reference=reference, K=np.stack([K, K]), pair_rotations={(0, 1): np.eye(3)}, uv=uv,
+                   left={0: np.array([True]), 1: np.array([True])})

@@ -77,7 +77,7 @@ def test_a_method_that_missed_is_scored_where_it_found_a_hand():
     assert (a["scored"], a["frames"]) == (1, 2)
     assert a["mono_m"] == pytest.approx(3.0 / 21.0, abs=1e-9)  # frame 0 only
     pair = out["pairs"]["0-1"]["all"]["mp"]
-    assert pair["scored"] == 1 and np.isnan(pair["mono_m"])  # one frame: no R to estimate
+    assert pair["scored"] == 1 and pair["mono_m"] == pytest.approx(3.0 / 42.0, abs=1e-9)
     both = out["views"]["a"]["answered"]  # every method on the frames all of them answered on
     assert both["net"]["mono_m"] == pytest.approx(3.0 / 21.0, abs=1e-9) and both["net"]["frames"] == 1
 
@@ -90,7 +90,8 @@ def test_trained_frames_are_scored_apart():
     assert out["views"]["a"]["held_out"]["net"]["mono_m"] == pytest.approx(4.0 / 21.0, abs=1e-9)
 
 
-def test_registry_lists_the_capture():
+def test_registry_lists_the_capture_and_stb():
+    assert {"capture", "stb"} <= set(registry.SETS)
     cap = registry.SETS["capture"]
     assert cap.role in registry.ROLES and cap.train_frames == (0, 60)
     assert cap.trained and "0-59" in cap.trained and "distillation" in cap.trained
@@ -112,6 +113,18 @@ def test_label_crops_cut_around_the_labels_by_the_margin():
     assert crops.shape == (1, 128, 128, 3) and crops.dtype == np.uint8
     ends = apply_affine(aff[0], np.array([[300.0, 200.0], [400.0, 200.0]]))
     assert ends[1, 0] - ends[0, 0] == pytest.approx(128.0 / 1.25)  # 100 px of a 125 px box
+
+
+def test_the_stb_pair_as_a_set():
+    from adapter.real_eval.side_sets import stb_set
+    from handpose.crop import apply_affine
+
+    s = stb_set()
+    assert s.views == ("left", "right") and s.left[0].all() and s.pair_rotations[(0, 1)].tolist() == np.eye(3).tolist()
+    for c in (0, 1):
+        assert s.crops[c][0].shape == (1, 128, 128, 3)
+        inside = apply_affine(s.crops[c][1][0], s.uv[c][0])  # the labels' extent is 1 / 1.375 of the crop
+        assert np.ptp(inside, axis=0).max() == pytest.approx(128.0 / 1.375)
 
 
 def test_missing_side_env_names_the_script(tmp_path):
