@@ -11,7 +11,12 @@ method on those crops (`predict`) -> rows and tables of the project's metric (`r
 - models.py: the models scored (shipped, distilled, adapted under runs/real);
 - side_sets.py: the real STB pair and the synthetic test splits, scored beside;
 - report.py: the report's parts (adaptation records, means over pairs, carried rows, commands);
-- page.py: docs/results/real_pairs.md from the report.
+- page.py: docs/results/real_pairs.md from the report;
+- registry.py: the real evaluation sets (a loader each, role selection / report, what of it
+  trained) that bench.bench_real_sets scores; scorer.py: every method on one set (Mono-M per
+  view, Mono-M / Dual-M per pair, the served 2D's error, methods that missed some crops);
+- mediapipe_side.py: MediaPipe Hands on a set's crops via mediapipe_runner.py, run by the side
+  environment .venv-mediapipe (scripts/mediapipe-env), never imported here.
 
 The reference of the capture is MediaPipe's own 2D triangulated: it flatters MediaPipe
 (page.CAVEAT, printed beside every table).

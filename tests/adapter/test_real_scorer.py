@@ -194,3 +194,23 @@ def test_mediapipe_is_imported_by_its_runner_only_and_no_dependency():
     reqs = list(project.get("dependencies", [])) + [r for v in project.get("optional-dependencies", {}).values()
                                                     for r in v]
     assert not [r for r in reqs if "mediapipe" in r.lower()], reqs
+
+
+def test_a_ray_checkpoint_is_rotated_to_the_camera_and_a_left_hand_mirrored(tmp_path):
+    from adapter.checkpoint import load_checkpoint
+    from adapter.predict import predict_crops
+    from adapter.real_eval.predict import crop_boxes, model_predictions
+    from handpose.crop import box_to_affine, crop_ray_rotation, ray_to_camera
+
+    box = np.array([400.0, 50.0, 560.0, 210.0])  # off-centre: the ray frame differs from the camera's
+    crop = np.random.default_rng(0).integers(0, 255, (1, 128, 128, 3), dtype=np.uint8)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    s = RealSet(name="one", views=("a",), frames={0: np.array([0])}, crops={0: (crop, box_to_affine(box)[None])},
+                reference={0: np.zeros((1, 21, 3))}, K=K[None], pair_rotations={}, left={0: np.array([True])})
+    assert crop_boxes(s.crops[0][1]) == pytest.approx(box[None])
+    path = "models/pretrained/detnet_light_ray.pt"
+    got = model_predictions(path, s, cache_dir=tmp_path)["cams"][0]["joints"]
+    model, payload = load_checkpoint(path)
+    raw = predict_crops(model, crop, True, bone_mm=float(payload["reference_bone_mm"])).joints
+    assert got == pytest.approx(ray_to_camera(raw, crop_ray_rotation(K, box)), abs=1e-6)
+    assert model_predictions(path, s, cache_dir=tmp_path)["cams"][0]["joints"] == pytest.approx(got)  # cached
