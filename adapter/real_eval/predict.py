@@ -21,8 +21,9 @@ _KEYS = ("frames", "joints", "conf", "uv")
 def model_predictions(path: str | Path, s: RealSet, views: Iterable[int] | None = None,
                       cache_dir: Path = PREDICTIONS_DIR) -> dict:
     """One checkpoint on the crops of `views` (default: all) of a set, plus its learned R if it
-    has one. Cached in `cache_dir` by the checkpoint's and the crops' SHA-256; a relative path
-    is taken from the repository root."""
+    has one. A set's left hands (`RealSet.left`) are mirrored before the network and back. Cached
+    in `cache_dir` by the checkpoint's and the crops' SHA-256; a relative path is taken from the
+    repository root."""
     import torch
 
     from adapter.checkpoint import file_sha256, load_checkpoint
@@ -34,6 +35,8 @@ def model_predictions(path: str | Path, s: RealSet, views: Iterable[int] | None 
     h = hashlib.sha256(file_sha256(path).encode())
     for c in sorted(views):
         h.update(s.crops[c][0].tobytes())
+        if s.left is not None:  # left hands are mirrored by predict_crops: part of what is predicted
+            h.update(s.left_at(c).tobytes())
     cache = Path(cache_dir) / f"{h.hexdigest()[:20]}.npz"
     model, payload = load_checkpoint(path)
     r = payload.get("rotation")
@@ -46,7 +49,8 @@ def model_predictions(path: str | Path, s: RealSet, views: Iterable[int] | None 
     out = {}
     for c in views:
         im, aff = s.crops[c]
-        preds = [predict_crops(model, im[i:i + 64], bone_mm=bone) for i in range(0, len(im), 64)]
+        left = s.left_at(c)
+        preds = [predict_crops(model, im[i:i + 64], left=left[i:i + 64], bone_mm=bone) for i in range(0, len(im), 64)]
         joints = np.concatenate([q.joints for q in preds])
         conf = np.concatenate([q.confidence for q in preds])
         uv = crop_to_full(np.concatenate([q.uv for q in preds]), aff)

@@ -29,7 +29,17 @@ class RealSet:
     name: what the tables call it; views (C,) camera names; frames {c: (F_c,) int, ascending};
     crops {c: ((F_c, 128, 128, 3) uint8 RGB, (F_c, 2, 3) affines full-image px -> crop px)};
     reference {c: (F_c, 21, 3) mm in camera c's frame}; K (C, 3, 3) px; pair_rotations
-    {(a, b): (3, 3) calibrated, x_b = R @ x_a} (empty for a set of single views)."""
+    {(a, b): (3, 3) calibrated, x_b = R @ x_a} (empty for a set of single views).
+
+    Optional (their defaults keep the capture's RealSet as it was):
+    left {c: (F_c,) bool}: the frames showing a left hand. Crops, affines and reference are never
+    mirrored here; a right-hand model is given `left` (adapter.predict.predict_crops mirrors the
+    crop before the network and the output back). None: every hand is a right hand.
+    uv {c: (F_c, 21, 2) full-image px}: the labels' own 2D, NaN where a joint is not labelled.
+    None: the 2D reference is the 3D reference projected with K.
+    has_3d: False for a set labelled in 2D only; its reference is then all NaN (and K may be NaN
+    where the source gives no intrinsics): score its 2D error only.
+    people: how many different people the set shows (0: not known)."""
 
     name: str
     views: tuple[str, ...]
@@ -38,6 +48,10 @@ class RealSet:
     reference: dict[int, np.ndarray]
     K: np.ndarray
     pair_rotations: dict[tuple[int, int], np.ndarray]
+    left: dict[int, np.ndarray] | None = None
+    uv: dict[int, np.ndarray] | None = None
+    has_3d: bool = True
+    people: int = 0
 
     @property
     def pairs(self) -> tuple[tuple[int, int], ...]:
@@ -50,6 +64,22 @@ class RealSet:
     def reference_at(self, c: int, frames: np.ndarray) -> np.ndarray:
         """View c's reference at some of its frames. (N, 21, 3) mm"""
         return self.reference[c][np.searchsorted(self.frames[c], frames)]
+
+    def left_at(self, c: int, frames: np.ndarray | None = None) -> np.ndarray:
+        """View c's left-hand flags at some of its frames (default all). (N,) bool"""
+        frames = self.frames[c] if frames is None else np.asarray(frames)
+        if self.left is None:
+            return np.zeros(len(frames), dtype=bool)
+        return self.left[c][np.searchsorted(self.frames[c], frames)]
+
+    def uv_at(self, c: int, frames: np.ndarray | None = None) -> np.ndarray:
+        """View c's 2D reference at some of its frames (default all): the labels' 2D where the set
+        has them, else the 3D reference projected with K[c]. (N, 21, 2) full-image px"""
+        frames = self.frames[c] if frames is None else np.asarray(frames)
+        if self.uv is not None:
+            return self.uv[c][np.searchsorted(self.frames[c], frames)]
+        proj = self.reference_at(c, frames) @ np.asarray(self.K[c], dtype=np.float64).T
+        return proj[..., :2] / proj[..., 2:]
 
 
 def frames_subsets(train_frames: tuple[int, int], frames: np.ndarray) -> dict[str, np.ndarray]:
