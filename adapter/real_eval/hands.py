@@ -30,8 +30,9 @@ from handpose.skeleton import NUM_JOINTS
 REAL_EVAL_DIR = ASSETS_DIR / "real_eval"
 MIN_LABELLED = 11  # a hand with fewer labelled joints is left out (no extent to box, nothing to score)
 # Roles, fixed once before any model is trained against these sets (docs/data.md): `selection`
-# picks the shipped default, `report` is only ever reported.
-ROLES = {"interhand26m": "selection", "freihand": "selection", "onehand10k": "report",
+# picks the shipped default, `report` is only ever reported. The only 3D set reports, so that
+# the 3D figure the README shows was never used to choose.
+ROLES = {"interhand26m": "report", "freihand": "selection", "onehand10k": "selection",
          "panoptic_hand": "report", "coco_wholebody_hand": "report"}
 
 
