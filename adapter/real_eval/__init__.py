@@ -6,6 +6,9 @@ method on those crops (`predict`) -> rows and tables of the project's metric (`r
 - sets.py: `RealSet`, the seam a new real set plugs into beside the capture;
 - capture.py: the real 4-camera capture of ../shared (adapter.data.real_pairs) as a RealSet,
   and MediaPipe's own predictions on it;
+- hands.py, interhand.py, coco2d.py: the independent real sets carried in assets/real_eval
+  (InterHand2.6M with 3D; FreiHAND, OneHand10K, CMU hands, COCO-WholeBody hands in 2D), their
+  one box rule, their roles and `load_real_set(name)`;
 - predict.py: one checkpoint's predictions on a set's crops (cached);
 - rows.py: per camera and per pair rows (Mono, Mono-M, Dual-M, R errors) and their means;
 - models.py: the models scored (shipped, distilled, adapted under runs/real);
