@@ -80,9 +80,18 @@ def test_3d_sets_joint_order_and_scale():
 
 
 def test_interhand_counts_and_sides():
+    """6 hands, 3 left; each side's chirality agrees with its flag: the thumb's second joint lies
+    on the side of the palm plane (index MCP, little MCP, wrist) that the project's right hands
+    (the STB articulations, 97 % of them) put it on, by more than 15 mm."""
     s = _load("interhand26m")
     assert len(s.views) == 4 and sum(len(f) for f in s.frames.values()) == 6
     assert sum(int(s.left_at(c).sum()) for c in s.frames) == 3
+    for c in s.frames:
+        j = s.reference[c]
+        w = j[:, 0]
+        n = np.cross(j[:, 5] - w, j[:, 17] - w)
+        side = np.einsum("ij,ij->i", n / np.linalg.norm(n, axis=-1, keepdims=True), j[:, 2] - w)
+        assert np.all(np.where(s.left_at(c), -side, side) > 15)
 
 
 def test_2d_sets_have_no_3d(real_set):
