@@ -38,7 +38,7 @@ def model_predictions(path: str | Path, s: RealSet, views: Iterable[int] | None 
     path = REPO_ROOT / path if not Path(path).is_absolute() else Path(path)
     model, payload = load_checkpoint(path)
     ray = trained_frame(payload) == "ray"
-    left = {c: _left(s, c) for c in views}
+    left = {c: s.left_at(c) for c in views}
     h = hashlib.sha256(file_sha256(path).encode())
     for c in sorted(views):
         h.update(s.crops[c][0].tobytes())
@@ -59,7 +59,7 @@ def model_predictions(path: str | Path, s: RealSet, views: Iterable[int] | None 
         im, aff = s.crops[c]
         preds = [predict_crops(model, im[i:i + 64], left[c][i:i + 64], bone_mm=bone) for i in range(0, len(im), 64)]
         joints = np.concatenate([q.joints for q in preds])
-        if ray:
+        if ray and np.isfinite(s.K[c]).all():  # a view without intrinsics (2D-only set) stays in the ray frame
             joints = ray_to_camera(joints, crop_ray_rotation(s.K[c], crop_boxes(aff)))
         conf = np.concatenate([q.confidence for q in preds])
         uv = crop_to_full(np.concatenate([q.uv for q in preds]), aff)
@@ -77,11 +77,6 @@ def crop_boxes(affines: np.ndarray, size: int = 128) -> np.ndarray:
     corners = crop_to_full(np.broadcast_to(np.array([[-0.5, -0.5], [size - 0.5, size - 0.5]]),
                                            (len(affines), 2, 2)), affines)
     return corners.reshape(len(affines), 4)
-
-
-def _left(s: RealSet, c: int) -> np.ndarray:
-    """View c's left flags (F_c,) bool (all False for a set of right hands)."""
-    return np.zeros(len(s.frames[c]), bool) if s.left is None else np.asarray(s.left[c], dtype=bool)
 
 
 def select(pred: dict, frames: np.ndarray) -> dict:

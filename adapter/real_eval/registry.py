@@ -1,7 +1,9 @@
 """The real evaluation sets the scorer (bench.bench_real_sets) scores, each registered once
 with its role and what of it trained anything: a small registry of loaders.
 
-A new set registers with one line beside the capture's, at the end of this module:
+This is the one list of sets: the capture, the STB pair and the independent sets carried in
+assets/real_eval (hands.py, interhand.py, coco2d.py), each with its role; `load(name)` loads
+one. A new set registers with one line beside the others, at the end of this module:
 
     register(Registered("myset", load=my_loader, role="report", trained=None,
                         about="12 people, 1 camera, 3D labels, hands holding objects"))
@@ -13,7 +15,8 @@ labels' extent with `label_crops` (the capture's margin, BOX_MARGIN); its `uv` h
 labels (full-image px) where it has 2D, its `left` the left hands.
 
 role: 'selection' (its figures pick the shipped default) or 'report' (only ever reported),
-fixed before any model is trained against it. trained: None where the set trained nothing,
+fixed once before any model is trained against it (the assets/real_eval sets' on 2026-12-20,
+docs/data.md "Independent real evaluation sets"). trained: None where the set trained nothing,
 else what of it trained which model; train_frames: the frames [first, end) that did, scored
 apart from the rest (held out).
 """
@@ -59,26 +62,40 @@ def register(entry: Registered) -> Registered:
     return entry
 
 
+def hand_box(uv: np.ndarray, margin: float | None = None) -> np.ndarray:
+    """The crop box (4,) x0, y0, x1, y1 px of one hand: square, `margin` (default the capture's
+    BOX_MARGIN, 1.375) x the larger extent of its labelled 2D (uv (21, 2) px, NaN rows ignored)."""
+    from adapter.data.real_pairs import BOX_MARGIN
+    from handpose.crop import square_box
+
+    pts = np.asarray(uv, dtype=np.float64)
+    pts = pts[np.isfinite(pts).all(-1)]
+    if len(pts) < 2:
+        raise ValueError("a hand box needs at least two labelled joints")
+    return square_box(pts, BOX_MARGIN if margin is None else margin)
+
+
 def label_crops(images: list[np.ndarray], uv: np.ndarray, margin: float | None = None,
                 boxes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The crops every method gets: images (N of (H, W, 3) uint8 RGB), cut around `boxes`
-    (N, 4) x0, y0, x1, y1 px when the set has its own, else a square of `margin` (default
-    the capture's BOX_MARGIN, 1.375) x the extent of its 2D labels uv (N, 21, 2) px (NaN
-    joints ignored). Returns (crops (N, 128, 128, 3) uint8, affines (N, 2, 3) full -> crop px)."""
-    from adapter.data.real_pairs import BOX_MARGIN
+    (N, 4) x0, y0, x1, y1 px when the set has its own, else `hand_box` of its 2D labels uv
+    (N, 21, 2) px (`margin` x their extent, NaN joints ignored). Returns (crops (N, 128, 128,
+    3) uint8, affines (N, 2, 3) full -> crop px)."""
     from handpose.crop import INPUT_SIZE, box_to_affine, crop_image, square_box
 
-    m = BOX_MARGIN if margin is None else margin
     crops, affines = [], []
     for i, img in enumerate(images):
-        if boxes is not None:
-            box = square_box(np.reshape(boxes[i], (2, 2)), 1.0)
-        else:
-            pts = np.asarray(uv[i], dtype=np.float64)
-            box = square_box(pts[np.isfinite(pts).all(-1)], m)
+        box = square_box(np.reshape(boxes[i], (2, 2)), 1.0) if boxes is not None else hand_box(uv[i], margin)
         crops.append(crop_image(img, box, INPUT_SIZE)[0])
         affines.append(box_to_affine(box, INPUT_SIZE))
     return np.stack(crops), np.stack(affines)
+
+
+def load(name: str) -> RealSet:
+    """One registered set, loaded, by name (KeyError naming the registered ones)."""
+    if name not in SETS:
+        raise KeyError(f"unknown real set {name!r}: one of {', '.join(SETS)}")
+    return SETS[name].load()
 
 
 def _capture() -> RealSet:
@@ -109,4 +126,43 @@ register(Registered(
             "frame 0's among them",
     about="the STB pair carried in assets/stb: frame 0 of B1Counting, one person, a left hand, a rectified "
           "stereo pair (2 views, R = identity), STB's own 3D labels; crops 1.375x the labels' 2D extent"))
-# The other sets register here, one line each (module doc).
+
+
+def _interhand() -> RealSet:
+    from adapter.real_eval.interhand import interhand_set
+
+    return interhand_set()
+
+
+def _coco2d(name: str) -> Callable[[], RealSet]:
+    def load_2d() -> RealSet:
+        from adapter.real_eval import coco2d
+
+        return getattr(coco2d, f"{name}_set")()
+
+    return load_2d
+
+
+_MMPOSE = "open-mmlab/mmpose's test data (assets/real_eval), "
+# The assets/real_eval sets trained nothing (trained=None): their licences forbid training a shipped model and
+# their people are in no training data (docs/data.md); roles fixed on 2026-12-20, before any training against them.
+register(Registered(
+    "interhand26m", load=_interhand, role="report", trained=None,
+    about=_MMPOSE + "InterHand2.6M: 4 images of 4 people from 4 calibrated cameras (one each), 6 hands (3 left), "
+          "3D labels (mm), 2D = their projection; no objects"))
+register(Registered(
+    "freihand", load=_coco2d("freihand"), role="selection", trained=None,
+    about=_MMPOSE + "FreiHAND: 8 images = 2 right hands (<= 2 people) x 4 backgrounds, 1 camera each, K not carried, "
+          "2D labels only; a pen-like stick held"))
+register(Registered(
+    "onehand10k", load=_coco2d("onehand10k"), role="selection", trained=None,
+    about=_MMPOSE + "OneHand10K: web images, 3 hands of 3 people (a 4th has too few labelled joints), "
+          "cameras unknown, 2D labels (some joints unlabelled); no objects"))
+register(Registered(
+    "panoptic_hand", load=_coco2d("panoptic_hand"), role="report", trained=None,
+    about=_MMPOSE + "CMU Panoptic hand keypoints, manual set: 2 images (MPII, New Zealand Sign Language), 4 hands "
+          "(2 left) of 2 people, cameras unknown, 2D labels only; a cello and its bow"))
+register(Registered(
+    "coco_wholebody_hand", load=_coco2d("coco_wholebody_hand"), role="report", trained=None,
+    about=_MMPOSE + "COCO-WholeBody hands: 4 COCO photographs, 10 hands (5 left) of 7 people, 10-30 px, cameras "
+          "unknown, 2D labels only; gloved hands gripping ski poles, handlebars"))

@@ -5,7 +5,8 @@ method's uv in full-image px) against the set's 2D labels where it has 2D; per p
 Dual-M (rows.pair_row: the calibrated R, the estimator's, the paper's initial R). A method that
 found no hand on some crops (MediaPipe: `found`) is scored on the crops it found, and says how
 many; the networks answer on every crop. Frames that trained a model (a set's train_frames)
-are scored apart from the held-out ones."""
+are scored apart from the held-out ones. A set labelled in 2D only (RealSet.has_3d False) gets
+its 2D error only: no Mono-M (None), no pairs."""
 
 from __future__ import annotations
 
@@ -27,18 +28,19 @@ def found_frames(pred_view: dict) -> np.ndarray:
 
 def view_row(s: RealSet, c: int, pred_view: dict, frames: np.ndarray) -> dict:
     """One method on view c at some of its frames (N,): frames asked, frames scored (those
-    it answered on), mono_m (mm; NaN when none), px_2d_median / px_2d_mean (px, the served 2D
-    against s.uv, joints without a label left out; None without 2D labels)."""
+    it answered on), mono_m (mm; NaN when none, None for a set without 3D), px_2d_median /
+    px_2d_mean (px, the served 2D against s.uv_at: the set's 2D labels, else its 3D reference
+    projected; joints without a label left out; None where it has neither)."""
     scored = np.intersect1d(frames, found_frames(pred_view))
-    row: dict = {"frames": int(len(frames)), "scored": int(len(scored)), "mono_m": float("nan"),
-                 "px_2d_median": None, "px_2d_mean": None}
+    row: dict = {"frames": int(len(frames)), "scored": int(len(scored)),
+                 "mono_m": float("nan") if s.has_3d else None, "px_2d_median": None, "px_2d_mean": None}
     if not len(scored):
         return row
     p = select(pred_view, scored)
-    row["mono_m"] = float(joint_errors(p["joints"], s.reference_at(c, scored)).mean())
-    if s.uv is not None:
-        label = s.uv[c][np.searchsorted(s.frames[c], scored)]
-        err = np.linalg.norm(np.asarray(p["uv"], dtype=np.float64) - label, axis=-1)
+    if s.has_3d:
+        row["mono_m"] = float(joint_errors(p["joints"], s.reference_at(c, scored)).mean())
+    if s.uv is not None or np.isfinite(s.K[c]).all():
+        err = np.linalg.norm(np.asarray(p["uv"], dtype=np.float64) - s.uv_at(c, scored), axis=-1)
         err = err[np.isfinite(err)]
         if len(err):
             row["px_2d_median"], row["px_2d_mean"] = float(np.median(err)), float(err.mean())
@@ -90,13 +92,14 @@ def score_set(s: RealSet, methods: dict[str, dict], train_frames: tuple[int, int
     answered: dict = {c: answered_by_all(s, methods, c) for c in s.frames}
     if all(len(answered[c]) == len(s.frames[c]) for c in s.frames):
         answered = dict.fromkeys(s.frames)  # every method answered everywhere: no such subset
+    pairs_scored = s.pairs if s.has_3d else ()  # a 2D-only set has no Mono-M / Dual-M
     views = {s.views[c]: {sub: {m: view_row(s, c, p["cams"][c], fr) for m, p in methods.items()}
                           for sub, fr in _subsets(s.frames[c], train_frames, answered[c]).items()}
              for c in sorted(s.frames)}
     pairs = {f"{a}-{b}": {sub: {m: pair_score(s, a, b, p, fr) for m, p in methods.items()}
                           for sub, fr in _subsets(s.common_frames(a, b), train_frames, None if answered[a] is None
                                                   else np.intersect1d(answered[a], answered[b])).items()}
-             for a, b in s.pairs}
+             for a, b in pairs_scored}
     mean: dict[str, dict] = {}
     for sub in dict.fromkeys(k for v in views.values() for k in v):
         mean[sub] = {}

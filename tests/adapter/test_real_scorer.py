@@ -214,3 +214,17 @@ def test_a_ray_checkpoint_is_rotated_to_the_camera_and_a_left_hand_mirrored(tmp_
     raw = predict_crops(model, crop, True, bone_mm=float(payload["reference_bone_mm"])).joints
     assert got == pytest.approx(ray_to_camera(raw, crop_ray_rotation(K, box)), abs=1e-6)
     assert model_predictions(path, s, cache_dir=tmp_path)["cams"][0]["joints"] == pytest.approx(got)  # cached
+
+
+def test_a_2d_only_set_gets_its_2d_error_and_no_mono_m():
+    """A set labelled in 2D only (reference NaN, K NaN: has_3d False) is scored in 2D: the
+    served 2D's median error against its labels, no Mono-M, no pairs."""
+    s, r = _two_frames()
+    flat = RealSet(name="flat", views=s.views, frames=s.frames, crops=s.crops,
+                   reference={c: np.full_like(v, np.nan) for c, v in s.reference.items()},
+                   K=np.full_like(s.K, np.nan), pair_rotations={(0, 1): r}, uv=s.uv)
+    assert not flat.has_3d and s.has_3d
+    out = scorer.score_set(flat, _methods(s))
+    a = out["views"]["a"]["all"]["net"]
+    assert a["mono_m"] is None and a["px_2d_median"] == pytest.approx(5.0)
+    assert out["pairs"] == {} and out["mean"]["all"]["net"]["px_2d_median"] == pytest.approx(2.5)
