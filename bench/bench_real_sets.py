@@ -84,7 +84,7 @@ def cell(row: dict, key: str, px: bool = True) -> str:
     """'mono (2D px) [scored/frames]' of one row for the tables ('2D px' alone for a set
     without 3D)."""
     text = fmt(row.get(key))
-    if px and row.get("px_2d_median") is not None:
+    if px and fmt(row.get("px_2d_median")) != "-":
         text = (f"{fmt(row['px_2d_median'])} px" if row.get(key) is None
                 else f"{text} ({fmt(row['px_2d_median'])} px)")
     if row.get("scored", 0) != row.get("frames", 0):

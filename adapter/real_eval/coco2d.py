@@ -59,8 +59,9 @@ def freihand_set(root: str | Path = FREIHAND_DIR) -> RealSet:
 
 
 def onehand10k_set(root: str | Path = ONEHAND10K_DIR) -> RealSet:
-    """OneHand10K (mmpose test data): 4 images of 4 people, one hand each, some joints unlabelled."""
-    return build_set("onehand10k", coco_hands(Path(root), "test_onehand10k.json", ONEHAND10K_LEFT), people=4)
+    """OneHand10K (mmpose test data): 4 images of 4 people, one hand each, some joints unlabelled;
+    3 hands (3 people) kept (33.jpg has too few labelled joints)."""
+    return build_set("onehand10k", coco_hands(Path(root), "test_onehand10k.json", ONEHAND10K_LEFT), people=3)
 
 
 def panoptic_hand_set(root: str | Path = PANOPTIC_DIR) -> RealSet:

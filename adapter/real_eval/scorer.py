@@ -106,7 +106,8 @@ def score_set(s: RealSet, methods: dict[str, dict], train_frames: tuple[int, int
         for m in methods:
             vr = [v[sub][m] for v in views.values() if sub in v]
             pr = [p[sub][m] for p in pairs.values() if sub in p]
-            mean[sub][m] = {"mono_m": mean_of(vr, "mono_m"), "px_2d_median": mean_of(vr, "px_2d_median"),
+            mean[sub][m] = {"mono_m": mean_of(vr, "mono_m") if s.has_3d else None,
+                            "px_2d_median": mean_of(vr, "px_2d_median"),
                             "scored": int(sum(r["scored"] for r in vr)), "frames": int(sum(r["frames"] for r in vr)),
                             "pairs": len(pr), "mono_m_pairs": mean_of(pr, "mono_m"),
                             "dual_m_calibrated_r": mean_of(pr, "dual_m_calibrated_r"),

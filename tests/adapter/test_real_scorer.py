@@ -227,4 +227,5 @@ def test_a_2d_only_set_gets_its_2d_error_and_no_mono_m():
     out = scorer.score_set(flat, _methods(s))
     a = out["views"]["a"]["all"]["net"]
     assert a["mono_m"] is None and a["px_2d_median"] == pytest.approx(5.0)
-    assert out["pairs"] == {} and out["mean"]["all"]["net"]["px_2d_median"] == pytest.approx(2.5)
+    mean = out["mean"]["all"]["net"]
+    assert out["pairs"] == {} and mean["mono_m"] is None and mean["px_2d_median"] == pytest.approx(2.5)
