@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 import jobstore as J
-from tests.support.jobs import TINY, archive, render_pairs, upload, wait_for_job
+from tests.support.jobs import TINY, archive, render_pairs, start_layout_job, upload, wait_for_job, wait_until_settled
 from tests.support.server import ADMIN_TOKEN, assert_error, start_server, stb_request
 
 MIN_PAIRS = 8
@@ -153,10 +153,7 @@ def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs, 
     try:
         with server.client() as c:
             old = c.get("/v1/bundles").json()["active"]
-            assert c.put("/v1/layout", headers=h, json={"name": "headset2-top", "intrinsics": intr}).status_code == 200
-            r = upload(c, archive(folder), layout="headset2-top")
-            assert r.status_code == 202, r.text
-            job_id = r.json()["id"]
+            job_id = start_layout_job(c, folder, intr)
             wait_for_job(c, job_id, lambda j: j["progress"].get("step", 0) >= 1)
             os.killpg(_worker_pid(data, job_id), signal.SIGKILL)
             job = wait_for_job(c, job_id, lambda j: j["state"] == "interrupted", timeout_s=30)
@@ -167,8 +164,7 @@ def test_end_to_end_upload_kill_restart_activate_pose_rollback(tmp_path, pairs, 
                           shipped_bundles_dir=synthetic_bundles)
     try:
         with server.client() as c:
-            job = wait_for_job(c, job_id,
-                               lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
+            job = wait_until_settled(c, job_id)
             # the check accepted it (tiny run: see bench_check for the figures)
             assert job["state"] == "done", (job.get("check") or {}).get("reasons", job)
             assert job["attempts"] == 2 and job["progress"]["step"] == job["progress"]["total"]

@@ -111,7 +111,7 @@ def test_ray_runner_runs_a_job_to_a_checked_bundle_and_cancels_another(tmp_path,
 def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_path, ray_head, pairs,
                                                                            synthetic_bundles):
     """The end-to-end story over HTTP with S2DHAND_RUNNER=ray: the job runs as a Ray job."""
-    from tests.support.jobs import archive, upload, wait_for_job
+    from tests.support.jobs import start_layout_job, wait_until_settled
     from tests.support.server import ADMIN_TOKEN, start_server, stb_request
 
     folder, intr = pairs
@@ -122,11 +122,7 @@ def test_http_job_with_the_ray_runner_is_checked_activated_and_rolled_back(tmp_p
     try:
         with server.client() as c:
             old = c.get("/v1/bundles").json()["active"]
-            assert c.put("/v1/layout", headers=h, json={"name": "headset2-top", "intrinsics": intr}).status_code == 200
-            r = upload(c, archive(folder), layout="headset2-top")
-            assert r.status_code == 202, r.text
-            job = wait_for_job(c, r.json()["id"],
-                               lambda j: j["state"] in J.TERMINAL and (j["state"] != "done" or j["activated"]))
+            job = wait_until_settled(c, start_layout_job(c, folder, intr))
             assert job["state"] == "done", job
             assert c.get("/v1/bundles").json()["active"] == job["bundle"]
             assert c.post("/v1/pose", files=files, data=form).json()["bundle_id"] == job["bundle"]

@@ -12,7 +12,7 @@ import zipfile
 from pathlib import Path
 
 from adapter.paths import BUNDLES_DIR, REPO_ROOT, STB_DIR
-from jobstore import Job, JobStore
+from jobstore import TERMINAL, Job, JobStore
 from tests.support.server import ADMIN_TOKEN
 
 # Tiny and fp32 (bf16 is emulated on CPUs without native bf16, 130-160 s a step; fixed, not
@@ -141,3 +141,18 @@ def wait_for_job(client, job_id: str, pred, timeout_s: float = 900):
             return job
         time.sleep(0.5)
     raise AssertionError(f"job stuck: {job}")
+
+
+def start_layout_job(client, folder: Path, intrinsics: dict, layout: str = "headset2-top") -> str:
+    """Register `layout` with its intrinsics, upload the folder of pairs as a job for it
+    (202 asserted) and return the job's id."""
+    h = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    assert client.put("/v1/layout", headers=h, json={"name": layout, "intrinsics": intrinsics}).status_code == 200
+    r = upload(client, archive(folder), layout=layout)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def wait_until_settled(client, job_id: str) -> dict:
+    """Wait until the job has ended and, if done, its bundle is active (or it was refused)."""
+    return wait_for_job(client, job_id, lambda j: j["state"] in TERMINAL and (j["state"] != "done" or j["activated"]))
