@@ -26,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench.common import machine, print_table, write_json
+from handpose.crop import crop_to_full
+from handpose.geometry import rotation_angle
+from service.alarm import LayoutAlarm
+from service.config import AlarmConfig
 
-from bench.common import machine, print_table, write_json  # noqa: E402
-from handpose.crop import crop_to_full  # noqa: E402
-from handpose.geometry import rotation_angle  # noqa: E402
-from service.alarm import LayoutAlarm  # noqa: E402
-from service.config import AlarmConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 CAMS = ("top_left", "top_right")
 

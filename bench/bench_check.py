@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench.common import machine, print_table, write_json
 
-from bench.common import machine, print_table, write_json  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 PRETRAINED = ROOT / "models" / "pretrained" / "detnet_light.pt"
 INDOMAIN = ROOT / "models" / "pretrained" / "detnet_light_indomain.pt"

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from adapter.data.rig import load_rig
+from adapter.data.synth import GENERATOR_VERSION, Config, generate
+from handpose.geometry import rotation_angle
 
-from adapter.data.rig import load_rig  # noqa: E402
-from adapter.data.synth import GENERATOR_VERSION, Config, generate  # noqa: E402
-from handpose.geometry import rotation_angle  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 FULL_SOURCE = 20000
 FULL_FRAMES = 2000

@@ -29,14 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+from adapter.data.rig import load_rig
+from bench.common import machine, print_table, write_json
+from bench.synthetic_pairs import SyntheticPair, generator_cameras, headset_camera, synthetic_pair
+from handpose.bundle import json_safe
+from handpose.geometry import rotation_angle
+from handpose.rotation import estimate_rotation, uncertainty
 
-from adapter.data.rig import load_rig  # noqa: E402  (numpy only)
-from bench.common import machine, print_table, write_json  # noqa: E402
-from bench.synthetic_pairs import SyntheticPair, generator_cameras, headset_camera, synthetic_pair  # noqa: E402
-from handpose.bundle import json_safe  # noqa: E402
-from handpose.geometry import rotation_angle  # noqa: E402
-from handpose.rotation import estimate_rotation, uncertainty  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 FRAMES = (20, 40, 80, 160, 500)
 ANGLES = (10, 20, 35, 60, 90, 135, 180)
