@@ -177,7 +177,7 @@ def crop_frame(capture: Capture, root: str | Path, cam: int, frame: int,
         raise DataError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, the capture's cameras are "
                         f"{capture.size_wh[0]}x{capture.size_wh[1]}")
     box = square_box(capture.uv[cam, frame], margin)
-    return crop_image(img, box, INPUT_SIZE)[0], box_to_affine(box, INPUT_SIZE)
+    return crop_image(img, box, INPUT_SIZE)
 
 
 class RealPairDataset(Dataset):

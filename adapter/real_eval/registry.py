@@ -81,13 +81,14 @@ def label_crops(images: list[np.ndarray], uv: np.ndarray, margin: float | None =
     (N, 4) x0, y0, x1, y1 px when the set has its own, else `hand_box` of its 2D labels uv
     (N, 21, 2) px (`margin` x their extent, NaN joints ignored). Returns (crops (N, 128, 128,
     3) uint8, affines (N, 2, 3) full -> crop px)."""
-    from handpose.crop import INPUT_SIZE, box_to_affine, crop_image, square_box
+    from handpose.crop import INPUT_SIZE, crop_image, square_box
 
     crops, affines = [], []
     for i, img in enumerate(images):
         box = square_box(np.reshape(boxes[i], (2, 2)), 1.0) if boxes is not None else hand_box(uv[i], margin)
-        crops.append(crop_image(img, box, INPUT_SIZE)[0])
-        affines.append(box_to_affine(box, INPUT_SIZE))
+        crop, affine = crop_image(img, box, INPUT_SIZE)
+        crops.append(crop)
+        affines.append(affine)
     return np.stack(crops), np.stack(affines)
 
 

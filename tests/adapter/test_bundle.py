@@ -30,16 +30,13 @@ from handpose.bundle import (
 )
 from handpose.geometry import axis_angle_to_matrix
 from service.engine import Engine
-
-
-def shipped() -> Path:
-    return BUNDLES_DIR / (BUNDLES_DIR / "DEFAULT").read_text().strip()
+from tests.support.jobs import shipped_bundle
 
 
 @pytest.fixture
 def bundle(tmp_path: Path) -> Path:
-    dst = tmp_path / shipped().name
-    shutil.copytree(shipped(), dst)
+    dst = tmp_path / shipped_bundle().name
+    shutil.copytree(shipped_bundle(), dst)
     return dst
 
 
@@ -51,9 +48,9 @@ def _rewrite_manifest(path: Path, **changes) -> None:
 
 def test_shipped_bundle_is_the_single_folder_and_verifies():
     folders = [p for p in BUNDLES_DIR.iterdir() if p.is_dir()]
-    assert folders == [shipped()]
-    m = verify_bundle(shipped())
-    assert m.bundle_id == shipped().name and m.layout == "stb" and m.precision == "fp32"
+    assert folders == [shipped_bundle()]
+    m = verify_bundle(shipped_bundle())
+    assert m.bundle_id == shipped_bundle().name and m.layout == "stb" and m.precision == "fp32"
     np.testing.assert_allclose(m.rotation, np.eye(3))
     assert m.schema_version == SCHEMA_VERSION and m.parity["fp32"]["ok"]
     from adapter.checkpoint import file_sha256
@@ -63,10 +60,10 @@ def test_shipped_bundle_is_the_single_folder_and_verifies():
 
 def test_shipped_bundle_parity_against_torch():
     """ORT on the shipped graph against torch on its own checkpoint: STB + a headset split made now."""
-    model, _ = load_checkpoint(shipped() / "checkpoint.pt")
-    m = read_manifest(shipped())
+    model, _ = load_checkpoint(shipped_bundle() / "checkpoint.pt")
+    m = read_manifest(shipped_bundle())
     crops = default_parity_crops(frames=2)
-    got = run_session(cpu_session(shipped() / "model.onnx"), crops)
+    got = run_session(cpu_session(shipped_bundle() / "model.onnx"), crops)
     rep = parity_report(torch_reference(model, m.rotation, crops), got)
     assert rep["ok"], rep
     assert rep["max_abs"] < 1e-3 and rep["unexplained_flips"] == 0

@@ -11,16 +11,17 @@ import torch
 
 from adapter.checkpoint import load_checkpoint
 from adapter.demo import stb_frame0
-from adapter.paths import BUNDLES_DIR, STB_DIR
+from adapter.paths import STB_DIR
 from adapter.predict import predict_crops
 from adapter.s2dhand import attention_merge
 from handpose.crop import crop_image, crop_to_full, full_image_box
 from service.engine import Engine, EngineOptions, ImageError, PairInput, check_box, decode_image
+from tests.support.jobs import shipped_bundle
 
 
 @pytest.fixture(scope="module")
 def engine() -> Engine:
-    e = Engine.load(BUNDLES_DIR / (BUNDLES_DIR / "DEFAULT").read_text().strip())
+    e = Engine.load(shipped_bundle())
     e.warmup()
     return e
 
