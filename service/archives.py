@@ -17,16 +17,14 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import IO
 
+from service.domain import DomainError
+
 CHUNK = 1 << 20
 
 
-class ArchiveError(Exception):
+class ArchiveError(DomainError):
     """A refused archive: machine-readable `code`, one-line `message`, the request `field`
     it came in (None for a body that is the archive itself)."""
-
-    def __init__(self, code: str, message: str, field: str | None = None):
-        super().__init__(message)
-        self.code, self.message, self.field = code, message, field
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 from handpose.bundle import BundleError, Manifest, verify_bundle
 from handpose.crop import INPUT_SIZE, crop_image, full_image_box, normalise_image
 from handpose.pose import disagreement_deg, postprocess_fused, postprocess_view
+from service.domain import DomainError
 
 IMAGE_CODES = ("image_undecodable", "image_empty", "image_too_large", "image_too_small", "box_invalid",
                "box_outside_image", "box_too_small")
@@ -37,14 +38,9 @@ MIN_IMAGE_SIDE = 32
 MIN_BOX_SIDE = 16
 
 
-class ImageError(ValueError):
+class ImageError(DomainError, ValueError):
     """Bad input image or box. `code` is machine-readable (IMAGE_CODES); `field` names the
     request field (view1 / view2 / box1 / box2) when known."""
-
-    def __init__(self, code: str, message: str, field: str | None = None):
-        super().__init__(message)
-        self.code = code
-        self.field = field
 
 
 def _header_size(data: bytes) -> tuple[int, int] | None:

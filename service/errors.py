@@ -21,10 +21,7 @@ from starlette.routing import Match
 
 from handpose.bundle import BundleError
 from jobstore import JobError
-from service.archives import ArchiveError
-from service.engine import ImageError
-from service.intake import IntakeError
-from service.registry import RegistryError
+from service.domain import DomainError
 
 log = logging.getLogger("service")
 
@@ -45,8 +42,9 @@ INTAKE_STATUS = {"invalid_layout": 422, "invalid_intrinsics": 422, "pairs_layout
 JOB_STATUS = {"job_not_found": 404, "job_state_conflict": 409, "layout_busy": 409, "invalid_settings": 422}
 # Every domain code and its status: one code, one status, whoever raises it.
 STATUS = {**IMAGE_STATUS, **REGISTRY_STATUS, **ARCHIVE_STATUS, **INTAKE_STATUS, **JOB_STATUS}
-# The domain's error types; each carries `code` and `field` (None: about no one field).
-DOMAIN_ERRORS = (ImageError, RegistryError, ArchiveError, IntakeError, JobError)
+# The domain's error types (service/domain.py's shape, and the job store's); each carries
+# `code` and `field` (None: about no one field).
+DOMAIN_ERRORS = (DomainError, JobError)
 # Statuses Starlette raises by itself (unknown route, wrong method), with our codes.
 HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
               405: "method_not_allowed", 406: "not_acceptable", 413: "payload_too_large",

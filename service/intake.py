@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.archives import extract_archive
+from service.domain import DomainError
 from service.recent import RecentPairs
 
 _IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp"}
@@ -20,12 +21,8 @@ _IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp"}
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
-class IntakeError(Exception):
+class IntakeError(DomainError):
     """A refused job or layout request: machine-readable code, one-line message, field."""
-
-    def __init__(self, code: str, message: str, field: str | None = None):
-        super().__init__(message)
-        self.code, self.message, self.field = code, message, field
 
 
 def unpack_pairs(archive: Path, dest: Path, max_bytes: int, max_members: int) -> None:

@@ -37,6 +37,7 @@ from handpose.bundle import (
 )
 from handpose.clock import utc_now
 from service.archives import extract_archive
+from service.domain import DomainError
 from service.engine import Engine, EngineOptions
 
 log = logging.getLogger("service.registry")
@@ -47,12 +48,8 @@ DEFAULT = "DEFAULT"  # optional file in the shipped bundles folder naming the de
 BUNDLE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
-class RegistryError(Exception):
+class RegistryError(DomainError):
     """A refused bundle operation; `code` is machine-readable (errors.REGISTRY_STATUS)."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code, self.message = code, message
 
 
 @dataclass(frozen=True)
